@@ -1,0 +1,66 @@
+"""HTT exactly as in the paper (appendix "Model and Training Details"); the one place its numbers live.
+
+Usage: --config experiments/configs/htt_paper.py  (overrides: --config.batch_size=64, ...)
+"""
+
+import ml_collections
+
+
+def get_config(arg=None):
+  del arg
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  # DESIGN §2: pairs A = (xela, dtact9), B = (tac02, gsmini); S = both directions of each.
+  c.sensors = ("xela", "dtact9", "tac02", "gsmini")
+  c.pairs = (("xela", "dtact9"), ("tac02", "gsmini"))
+
+  c.model = ml_collections.ConfigDict()
+  c.model.dim = 192  # appendix Architecture: "embedding dimension D=192"
+  c.model.num_heads = 3  # appendix Architecture: "3 attention heads"
+  c.model.mlp_ratio = 4.0  # not stated in the paper; the ViT/MAE default
+  c.model.optical_encoder_depth = 3  # appendix Architecture: "visual-tactile encoders ... depth 3"
+  c.model.taxel_encoder_depth = 2  # appendix Architecture: "taxel-sensor encoders have depth 2"
+  c.model.trunk_depth = 9  # appendix Architecture: "shared transformer trunk has depth 9"
+  c.model.decoder_depth = 3  # appendix Architecture: "encoders and decoders each have depth 3"
+  c.model.predictor_depth = 3  # appendix Architecture: "cross-modal predictors each have depth 3"
+  c.model.image_size = 224  # §4.1 / appendix Patching: "resized to 224 x 224"
+  c.model.dtype_mm = "float32"  # compute dtype of matmuls; "bfloat16" on accelerators
+
+  c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
+  c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"
+
+  c.optim = ml_collections.ConfigDict()
+  c.optim.peak_lr = 3e-4  # appendix Optimization: "learning rate 3e-4"
+  c.optim.init_lr = 3e-6  # appendix Optimization: "linear warmup ... from 3e-6"
+  c.optim.end_lr = 3e-6  # appendix Optimization: "cosine decay back to 3e-6"
+  c.optim.warmup_steps = 2_000  # appendix Optimization: "first 2,000 steps"
+  c.optim.clip_norm = 1.0  # appendix Optimization: "Gradients are clipped at 1.0"
+  c.optim.weight_decay = 0.05  # not in the paper: MAE's AdamW weight decay (DESIGN §5)
+  c.optim.b1 = 0.9  # not in the paper: MAE's Adam betas (DESIGN §5)
+  c.optim.b2 = 0.95  # not in the paper: MAE's Adam betas (DESIGN §5)
+
+  c.align_weight_max = 0.1  # appendix Phased schedule: "fixed at alpha = 0.1"
+  c.align_hold_steps = 0  # appendix Phased schedule: "initialized as 0 and linearly increase"
+  c.align_ramp_steps = 20_000  # appendix Phased schedule: "for the first 20,000 steps"
+  c.align_target_from_full_pass = False  # ablation switch: literal z_v^j from the full pass (leaks)
+  c.skip_align_when_off = True  # do not compute the alignment branch while alpha_t = 0
+
+  c.data = ml_collections.ConfigDict()
+  c.data.root = ""  # HPT store directory; empty: the simulated dataset `data.preset` in the cache
+  c.data.preset = "large"  # simulator preset generated when data.root is empty
+  c.data.cache_dir = "~/.cache/htt_jax"
+  c.data.worker_count = 0  # Grain worker processes
+  c.data.prefetch = 2  # batches prefetched onto the devices
+
+  # Mesh axes: ("data", -1) takes every device; ("fsdp", n) shards parameters n ways.
+  c.mesh = (("data", -1), ("fsdp", 1))
+
+  c.log_every = 50
+  c.checkpoint_every = 1_000
+  c.keep_checkpoints = 3
+  c.figure_every = 5_000
+  c.resume_from = ""  # a checkpoint directory to resume from (params, optimizer, data state)
+  c.init_from = ""  # a checkpoint or backbone to take parameters from (partial restore)
+  c.export_backbone = True
+  c.lock()  # an override of a key that does not exist fails, naming it
+  return c

@@ -1,0 +1,70 @@
+"""Tokenizers: raw windows <-> patch sequences, and static-shape random masking.
+
+Optical windows [B, T, H, W, 3] become tubelets of patch_time x p x p pixels ordered (t, row,
+col); taxel windows [B, T, C] become temporal patches of patch_time frames. Both are exact
+reshapes, so `unpatchify(patchify(x)) == x` bit for bit.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from htt_jax.sensors import SensorSpec
+
+
+def patchify(spec: SensorSpec, x):
+  """[B, T, H, W, 3] or [B, T, C] -> patches [B, N, patch_dim]."""
+  pt = spec.patch_time
+  if spec.is_optical:
+    b, t, h, w, c = x.shape
+    p = spec.patch_size
+    x = x.reshape(b, t // pt, pt, h // p, p, w // p, p, c)
+    x = x.transpose(0, 1, 3, 5, 2, 4, 6, 7)  # B, t', row, col, pt, p, p, c
+    return x.reshape(b, (t // pt) * (h // p) * (w // p), pt * p * p * c)
+  b, t, c = x.shape
+  return x.reshape(b, t // pt, pt * c)
+
+
+def unpatchify(spec: SensorSpec, patches, frames_shape):
+  """Inverse of `patchify`; `frames_shape` is the window shape without the batch axis."""
+  pt = spec.patch_time
+  b = patches.shape[0]
+  if spec.is_optical:
+    t, h, w, c = frames_shape
+    p = spec.patch_size
+    x = patches.reshape(b, t // pt, h // p, w // p, pt, p, p, c)
+    x = x.transpose(0, 1, 4, 2, 5, 3, 6, 7)
+    return x.reshape(b, t, h, w, c)
+  t, c = frames_shape
+  return patches.reshape(b, t, c)
+
+
+def token_grid(spec: SensorSpec, image_size: int | None) -> tuple[int, ...]:
+  """Token grid shape: (time, rows, cols) for optical, (time,) for taxel."""
+  time_tokens = spec.frames_per_window // spec.patch_time
+  if spec.is_optical:
+    side = image_size // spec.patch_size
+    return (time_tokens, side, side)
+  return (time_tokens,)
+
+
+def num_masked(num_tokens: int, ratio: float) -> int:
+  """round(ratio * N), kept inside [1, N - 1] so both index sets are non-empty."""
+  return min(max(int(round(ratio * num_tokens)), 1), num_tokens - 1)
+
+
+def random_masking(rng, batch: int, num_tokens: int, ratio: float):
+  """Per-sample random split of token ids into kept and masked sets of static size.
+
+  Returns:
+    keep_ids_BxK, mask_ids_BxM: int32 token indices; K + M = num_tokens, M = round(ratio * N).
+  """
+  m = num_masked(num_tokens, ratio)
+  ids_BxN = jnp.argsort(jax.random.uniform(rng, (batch, num_tokens)), axis=1).astype(jnp.int32)
+  return ids_BxN[:, : num_tokens - m], ids_BxN[:, num_tokens - m:]
+
+
+def gather_tokens(x_BxNxD, ids_BxK):
+  """x[b, ids[b]] for every sample: [B, N, D], [B, K] -> [B, K, D]."""
+  return jnp.take_along_axis(x_BxNxD, ids_BxK[..., None], axis=1)

@@ -1,0 +1,152 @@
+"""The one jitted pretraining step (DESIGN §4), exactly as the paper's eqs. (1)-(3).
+
+Per paired sample and for each sensor i of the pair:
+  1. MAE: z_v = T(E_i(x_v)) on visible tokens; D_i reconstructs the masked patches (norm-pix MSE).
+  2. h_i = T(sg(E_i(x))) on all tokens: the source for i -> j and the target for j -> i.
+  3. For i -> j: z_v^j = T(sg(E_j(x_v^j))) from the visible target subset only; P_ij(h_i, z_v^j)
+     regresses sg(h_j) at the masked target positions.
+  L = L_MAE + alpha_t * L_Align.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from htt_jax import losses
+from htt_jax import schedules
+from htt_jax import tokenizers
+from htt_jax.model import HTT, embed, predictor_name
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+
+
+def init_state(model: HTT, tx: optax.GradientTransformation, rng) -> TrainState:
+  params = model.init(rng)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+
+def flatten_batch(model: HTT, batch) -> dict[str, jax.Array]:
+  """{pair_name: {sensor: x}} -> {sensor: x}; every model sensor must appear exactly once."""
+  flat = {}
+  for pair_name, pair_batch in batch.items():
+    for sensor, x in pair_batch.items():
+      if sensor in flat:
+        raise ValueError(f"sensor {sensor!r} appears in more than one pair of the batch")
+      flat[sensor] = x
+  return flat
+
+
+def _sensor_rng(rng, model: HTT, sensor: str):
+  return jax.random.fold_in(rng, [s.name for s in model.specs].index(sensor))
+
+
+def mae_losses(model: HTT, params, x_by_sensor, rng) -> dict[str, jax.Array]:
+  """Eq. (1): per-sensor masked reconstruction loss."""
+  out = {}
+  for sensor, x in x_by_sensor.items():
+    spec = model.spec(sensor)
+    patches = tokenizers.patchify(spec, x)
+    b, n, _ = patches.shape
+    keep, mask = tokenizers.random_masking(_sensor_rng(rng, model, sensor), b, n, spec.mae_mask_ratio)
+    visible = tokenizers.gather_tokens(patches, keep)
+    z_v = model.trunk(params, model.encode_tokens(params, sensor, visible, keep))
+    pred = model.decode(params, sensor, z_v, keep, mask)
+    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches, mask))
+  return out
+
+
+def full_pass(model: HTT, params, x_by_sensor) -> dict[str, jax.Array]:
+  """h_i = T(sg(E_i(x_i))) on all tokens; one pass per sensor serves as source (i -> j) and as
+  target (j -> i)."""
+  return {s: embed(model, params, s, x, block_encoder_grad=True) for s, x in x_by_sensor.items()}
+
+
+def align_predictions(model: HTT, params, x_by_sensor, h, rng, *, target_from_full_pass=False):
+  """P_ij(h_i, z_v^j) for every ordered pair: name -> (pred [B, M, D], keep_ids, mask_ids)."""
+  out = {}
+  for k, (src, tgt) in enumerate(model.ordered_pairs()):
+    spec = model.spec(tgt)
+    b, n, _ = h[tgt].shape
+    keep, mask = tokenizers.random_masking(jax.random.fold_in(rng, k), b, n, spec.target_mask_ratio)
+    if target_from_full_pass:
+      # Literal reading (ablation only): z_v^j gathered from the full pass sees masked tokens.
+      z_v = tokenizers.gather_tokens(h[tgt], keep)
+    else:
+      patches = tokenizers.gather_tokens(tokenizers.patchify(spec, x_by_sensor[tgt]), keep)
+      # sg at the encoder output: alignment gradients never reach E_j (paper §4.2).
+      z_v = model.trunk(params, jax.lax.stop_gradient(model.encode_tokens(params, tgt, patches, keep)))
+    out[predictor_name(src, tgt)] = (model.predict(params, src, tgt, h[src], z_v, keep, mask), keep, mask)
+  return out
+
+
+def align_losses(model: HTT, params, x_by_sensor, rng, *, target_from_full_pass=False):
+  """Eq. (2): per-ordered-pair latent prediction loss; gradients reach only T and P_ij."""
+  h = full_pass(model, params, x_by_sensor)
+  preds = align_predictions(model, params, x_by_sensor, h, rng,
+                            target_from_full_pass=target_from_full_pass)
+  out = {}
+  for src, tgt in model.ordered_pairs():
+    pred, _, mask = preds[predictor_name(src, tgt)]
+    # sg on the regression target prevents representation collapse (eq. 2).
+    target = jax.lax.stop_gradient(tokenizers.gather_tokens(h[tgt], mask))
+    out[predictor_name(src, tgt)] = losses.align_loss(pred, target)
+  return out
+
+
+def _mean(d):
+  return sum(d.values()) / len(d)
+
+
+def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Callable:
+  """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
+
+  config: the run's ConfigDict (total_steps, optim, align_weight_max, align_hold_steps,
+  align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+  """
+  lr_schedule = schedules.learning_rate(config.optim, config.total_steps)
+  pair_names = [predictor_name(s, t) for s, t in model.ordered_pairs()]
+
+  def train_step(state: TrainState, batch, rng):
+    rng = jax.random.fold_in(rng, state.step)  # no rng state: resume is exact
+    mae_rng, align_rng = jax.random.split(rng)
+    x_by_sensor = flatten_batch(model, batch)
+    alpha = schedules.align_weight(state.step, weight_max=config.align_weight_max,
+                                   hold_steps=config.align_hold_steps,
+                                   ramp_steps=config.align_ramp_steps)
+
+    def align_branch(params):
+      return align_losses(model, params, x_by_sensor, align_rng,
+                          target_from_full_pass=config.align_target_from_full_pass)
+
+    def loss_fn(params):
+      mae = mae_losses(model, params, x_by_sensor, mae_rng)
+      if config.skip_align_when_off:
+        zeros = lambda _: {k: jnp.zeros((), jnp.float32) for k in pair_names}
+        align = jax.lax.cond(alpha > 0, align_branch, zeros, params)
+      else:
+        align = align_branch(params)
+      l_mae, l_align = _mean(mae), _mean(align)
+      return l_mae + alpha * l_align, (mae, align, l_mae, l_align)
+
+    (loss, (mae, align, l_mae, l_align)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    # While alpha = 0 the predictors are frozen: no gradient, and no weight decay either.
+    updates["predictors"] = jax.tree.map(lambda u: jnp.where(alpha > 0, u, 0), updates["predictors"])
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, "mae": l_mae, "align": l_align, "alpha": alpha,
+               "lr": lr_schedule(state.step), "grad_norm": optax.global_norm(grads)}
+    metrics.update({f"mae/{k}": v for k, v in mae.items()})
+    metrics.update({f"align/{k}": v for k, v in align.items()})
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return train_step
