@@ -1,0 +1,272 @@
+"""Grain input pipelines over an HPT store: paired pretraining batches and single-sensor probe batches.
+
+Shape of the pretraining pipeline, per pair p (each pair its own index stream, so every batch
+holds a fixed number of samples of every pair and shapes are static):
+
+    MapDataset.source(window ids of p).seed(seed_p).shuffle().repeat()   # epochs reshuffled
+      [process_index::process_count]                                     # multi-host sharding
+      .batch(samples_per_pair, drop_remainder=True)                      # ids [b]
+    zip over pairs -> .map(read + preprocess) [-> .random_map(augment)]
+      -> .to_iter_dataset(ReadOptions) [-> .mp_prefetch(workers)]
+
+Reading happens after batching: one batch's tensorstore reads are issued together (one
+`ts.Batch` per sensor), which lets tensorstore decode chunks on its own threads. Everything
+before `to_iter_dataset` is index arithmetic on a `MapDataset`, so the iterator state is the
+next batch index: `get_state()` is a small JSON-able dict, and `set_state()` resumes exactly
+(with workers too; grain's `grain.checkpoint.CheckpointSave/CheckpointRestore` store it in Orbax).
+"""
+
+from __future__ import annotations
+
+import collections
+import sys
+from typing import Callable, Sequence
+
+import grain
+import numpy as np
+
+from data_pipelines import hpt_store
+from data_pipelines.preprocess import preprocess_window
+from htt_jax.sensors import pair_name
+
+# Raw reference frames kept per process: one per (shard, sensor, episode), reused by every
+# window of the episode.
+REFERENCE_CACHE_ENTRIES = 4096
+
+# augment(sample, rng) -> sample, sample = {sensor: float32 preprocessed window} of one paired
+# sample (pretraining) or {"x": window} (probes); called per sample with a generator that
+# depends only on (seed, batch index), so augmented batches are reproducible and resumable.
+Augment = Callable[[dict, np.random.Generator], dict]
+
+
+def _stream_seed(seed: int, stream: int) -> int:
+  """A 32-bit seed for one index stream; unrelated across `seed` values and streams.
+
+  Grain's shuffle reseeds epoch e with seed + e, so consecutive user seeds must not be passed
+  through directly (seed 1 epoch 0 would replay seed 0 epoch 1).
+  """
+  return int(np.random.SeedSequence([int(seed), int(stream)]).generate_state(1)[0])
+
+
+def _ensure_absl_flags() -> None:
+  # grain's worker processes read absl flags; unparsed flags raise inside the workers.
+  from absl import flags
+  if not flags.FLAGS.is_parsed():
+    flags.FLAGS.mark_as_parsed()
+
+
+class WindowSource:
+  """Random-access source over a list of window ids (the window index of one selection)."""
+
+  def __init__(self, window_ids: np.ndarray):
+    self._ids = np.asarray(window_ids, np.int64)
+
+  def __len__(self) -> int:
+    return len(self._ids)
+
+  def __getitem__(self, index: int) -> np.int64:
+    return self._ids[index]
+
+  def __repr__(self) -> str:
+    return f"WindowSource({len(self._ids)} windows)"
+
+
+class _Reader:
+  """Reads and preprocesses windows of one dataset; one instance per process (picklable)."""
+
+  def __init__(self, dataset: hpt_store.HPTDataset, image_size: int | None):
+    self.dataset = dataset
+    self.image_size = image_size
+    self._refs: collections.OrderedDict = collections.OrderedDict()
+
+  def __getstate__(self):
+    return {"dataset": self.dataset, "image_size": self.image_size}
+
+  def __setstate__(self, state):
+    self.__init__(state["dataset"], state["image_size"])
+
+  def _references(self, sensor: str, ids: np.ndarray) -> list[np.ndarray]:
+    ds = self.dataset
+    j = ds.sensor_names.index(sensor)
+    keys = [(int(ds._w_shard[w]), sensor, int(ds._w_reference[w, j])) for w in ids]  # pylint: disable=protected-access
+    missing = [n for n, k in enumerate(keys) if k not in self._refs]
+    if missing:
+      fetched = ds.read_references(sensor, ids[missing])
+      for n, ref in zip(missing, fetched):
+        self._refs[keys[n]] = ref
+        if len(self._refs) > REFERENCE_CACHE_ENTRIES:
+          self._refs.popitem(last=False)
+    return [self._refs[k] for k in keys]
+
+  def sensor_batch(self, sensor: str, ids: np.ndarray) -> np.ndarray:
+    """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n]."""
+    ds = self.dataset
+    ids = np.asarray(ids, np.int64)
+    frames = ds.read_frames(sensor, ids)
+    refs = self._references(sensor, ids)
+    spec, (mean, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
+    return np.stack([preprocess_window(spec, f, r, mean, std, self.image_size)
+                     for f, r in zip(frames, refs)])
+
+
+class _ReadPairedBatch:
+  """ids per pair -> {pair_name: {sensor: float32 [b, T, ...]}}."""
+
+  def __init__(self, reader: _Reader, pairs: Sequence[tuple[str, ...]]):
+    self.reader, self.pairs = reader, [tuple(p) for p in pairs]
+
+  def __call__(self, ids_per_pair: tuple[np.ndarray, ...]) -> dict:
+    return {pair_name(p): {s: self.reader.sensor_batch(s, ids) for s in p}
+            for p, ids in zip(self.pairs, ids_per_pair)}
+
+
+class _AugmentBatch:
+  """Applies a per-sample `augment` to a batch of nested {group: {sensor: [b, ...]}}."""
+
+  def __init__(self, augment: Augment, nested: bool):
+    self.augment, self.nested = augment, nested
+
+  def _apply(self, group: dict, rng: np.random.Generator) -> dict:
+    n = len(next(iter(group.values())))
+    samples = [self.augment({k: v[i] for k, v in group.items()}, rng) for i in range(n)]
+    return {k: np.stack([s[k] for s in samples]).astype(np.float32, copy=False) for k in group}
+
+  def __call__(self, batch: dict, rng: np.random.Generator) -> dict:
+    if self.nested:
+      return {p: self._apply(group, rng) for p, group in batch.items()}
+    out = dict(batch)
+    out.update(self._apply({"x": batch["x"]}, rng))
+    return out
+
+
+def _to_iter(ds: grain.MapDataset, worker_count: int, read_threads: int, prefetch: int):
+  it = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
+                                            prefetch_buffer_size=prefetch))
+  if worker_count > 0:
+    _ensure_absl_flags()
+    it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=worker_count,
+                                                     per_worker_buffer_size=prefetch))
+  return it
+
+
+def _check_sharding(batch_size: int, process_index: int, process_count: int) -> int:
+  if process_count < 1 or not 0 <= process_index < process_count:
+    raise ValueError(f"process_index {process_index} is not in [0, process_count={process_count})")
+  if batch_size % process_count:
+    raise ValueError(f"global batch_size {batch_size} is not divisible by process_count "
+                     f"{process_count}")
+  return batch_size // process_count
+
+
+def pretrain_dataset(dataset_dir, *, pairs: Sequence[Sequence[str]], batch_size: int,
+                     image_size: int | None, seed: int, process_index: int = 0,
+                     process_count: int = 1, worker_count: int = 0, augment: Augment | None = None,
+                     read_threads: int = 2, prefetch: int = 4) -> grain.IterDataset:
+  """Endless paired pretraining batches from the `pretrain` split.
+
+  Args:
+    dataset_dir: a finalized HPT dataset.
+    pairs: sensor pairs, e.g. `htt_jax.sensors.PAIRS`; every batch holds each of them.
+    batch_size: GLOBAL batch in paired samples. Each process gets batch_size // process_count,
+      split evenly over the pairs (b = batch_size // process_count // len(pairs) per pair).
+    image_size: side of the square optical input (None: the stored size).
+    seed: order seed; epochs are reshuffled, each pair with its own derived seed.
+    process_index, process_count: this process's slice of every pair's sample stream (the
+      slices of different processes are disjoint and together cover each epoch).
+    worker_count: grain worker processes (0: read in this process with `read_threads` threads).
+    augment: optional per-sample hook `augment({sensor: window}, rng) -> {sensor: window}`.
+    read_threads, prefetch: grain ReadOptions (threads, buffered batches per process).
+
+  Returns:
+    A grain.IterDataset of `{pair_name: {sensor: float32 [b, T, ...]}}`, optical windows
+    [b, T, image_size, image_size, 3], taxel windows [b, T, C]: reference-subtracted and
+    normalised with the manifest statistics.
+  """
+  per_process = _check_sharding(batch_size, process_index, process_count)
+  pairs = [tuple(p) for p in pairs]
+  if not pairs:
+    raise ValueError("pretrain_dataset needs at least one pair")
+  if per_process % len(pairs):
+    raise ValueError(f"per-process batch {per_process} (batch_size {batch_size} / process_count "
+                     f"{process_count}) is not divisible by the {len(pairs)} pairs")
+  per_pair = per_process // len(pairs)
+  dataset = hpt_store.open_dataset(dataset_dir)
+  streams = []
+  for k, pair in enumerate(pairs):
+    ids = dataset.windows("pretrain", sensors=pair)
+    if len(ids) == 0:
+      raise ValueError(f"{dataset.path / 'manifest.json'}: split 'pretrain' has no windows with "
+                       f"sensors {pair_name(pair)} (pair_windows: "
+                       f"{dataset.manifest.get('pair_windows', {}).get(pair_name(pair))})")
+    stream = (grain.MapDataset.source(WindowSource(ids)).seed(_stream_seed(seed, k)).shuffle()
+              .repeat())
+    streams.append(stream[process_index::process_count].batch(per_pair, drop_remainder=True))
+  ds = grain.experimental.ZipMapDataset(streams).map(_ReadPairedBatch(_Reader(dataset, image_size),
+                                                                      pairs))
+  if augment is not None:
+    ds = ds.random_map(_AugmentBatch(augment, nested=True), seed=_stream_seed(seed, len(pairs)))
+  return _to_iter(ds, worker_count, read_threads, prefetch)
+
+
+class _ReadTaskBatch:
+  """window ids [b] -> {'x', 'object_id', 'wrench', 'slip', 'window_id'}."""
+
+  def __init__(self, reader: _Reader, sensor: str):
+    self.reader, self.sensor = reader, sensor
+
+  def __call__(self, ids: np.ndarray) -> dict:
+    ids = np.asarray(ids, np.int64)
+    labels = self.reader.dataset.labels(ids, self.sensor)
+    return {"x": self.reader.sensor_batch(self.sensor, ids),
+            "object_id": labels["object_id"].astype(np.int32),
+            "wrench": labels["wrench"],
+            "slip": labels["slip"].astype(np.int32),
+            "window_id": ids}
+
+
+def task_dataset(dataset_dir, *, split: str, fold: str | None, sensor: str, batch_size: int,
+                 image_size: int | None, seed: int, shuffle: bool, repeat: bool,
+                 drop_remainder: bool | None = None, process_index: int = 0,
+                 process_count: int = 1, worker_count: int = 0, augment: Augment | None = None,
+                 read_threads: int = 2, prefetch: int = 4) -> grain.IterDataset:
+  """Single-sensor batches for the downstream probes (classification, force, slip).
+
+  Uses every window of `split`/`fold` whose episode has `sensor` (a paired classification
+  episode gives windows to each of its sensors), with the pretraining preprocessing.
+
+  Args:
+    dataset_dir: a finalized HPT dataset.
+    split, fold: the selection (fold None: all folds).
+    sensor: the sensor whose windows are read.
+    batch_size: global batch; each process gets batch_size // process_count.
+    image_size: optical input side (None: stored size).
+    seed: shuffle seed (also seeds `augment`).
+    shuffle: shuffle the windows (reshuffled each epoch when repeating).
+    repeat: repeat forever; else one pass.
+    drop_remainder: drop a last partial batch (default: `repeat`, so an evaluation pass sees
+      every window once).
+    process_index, process_count, worker_count, augment, read_threads, prefetch: as in
+      `pretrain_dataset`; `augment` receives {"x": window}.
+
+  Returns:
+    grain.IterDataset of {'x': float32 [b, T, ...], 'object_id': int32 [b] (-1 none),
+    'wrench': float32 [b, 6] (N, N*m; NaN none) at the window's last frame, 'slip': int32 [b]
+    (index into SLIP_CLASSES, -1 none), 'window_id': int64 [b]}.
+  """
+  per_process = _check_sharding(batch_size, process_index, process_count)
+  dataset = hpt_store.open_dataset(dataset_dir)
+  ids = dataset.windows(split, fold, sensors=(sensor,))
+  if len(ids) == 0:
+    raise ValueError(f"{dataset.path / 'manifest.json'}: split {split!r} fold {fold!r} has no "
+                     f"windows with sensor {sensor!r}")
+  ds = grain.MapDataset.source(WindowSource(ids)).seed(_stream_seed(seed, 0))
+  if shuffle:
+    ds = ds.shuffle()
+  if repeat:
+    ds = ds.repeat()
+  ds = ds[process_index::process_count]
+  ds = ds.batch(per_process, drop_remainder=repeat if drop_remainder is None else drop_remainder)
+  ds = ds.map(_ReadTaskBatch(_Reader(dataset, image_size), sensor))
+  if augment is not None:
+    ds = ds.random_map(_AugmentBatch(augment, nested=False), seed=_stream_seed(seed, 1))
+  return _to_iter(ds, worker_count, read_threads, prefetch)
