@@ -1,0 +1,145 @@
+"""The pretraining step's gradient semantics (DESIGN §4), on the tiny config."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments.configs import htt_tiny
+from htt_jax import losses, optimizer, tokenizers
+from htt_jax import train_step as ts
+from htt_jax.model import HTT, ModelConfig
+from htt_jax.synthetic_batch import synthetic_batch
+
+
+@pytest.fixture(scope="module")
+def setup():
+  cfg = htt_tiny.get_config()
+  model = HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs)
+  params = model.init(jax.random.key(0))
+  x = ts.flatten_batch(model, jax.tree.map(jnp.asarray, synthetic_batch(model, 4)))
+  return cfg, model, params, x
+
+
+def _mean(d):
+  return sum(d.values()) / len(d)
+
+
+def _leaves(tree):
+  return [np.asarray(l) for l in jax.tree.leaves(tree)]
+
+
+def _assert_every_leaf_nonzero(tree, where):
+  for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+    assert np.any(np.asarray(leaf) != 0), f"{where}{jax.tree_util.keystr(path)} got a zero gradient"
+
+
+@pytest.mark.parametrize("literal", [False, True])
+def test_alignment_gradient_is_exactly_zero_on_encoders(setup, literal):
+  _, model, params, x = setup
+  g = jax.jit(jax.grad(lambda p: _mean(ts.align_losses(model, p, x, jax.random.key(1),
+                                                       target_from_full_pass=literal))))(params)
+  for leaf in _leaves(g["encoders"]):
+    assert np.all(leaf == 0)
+  _assert_every_leaf_nonzero(g["trunk"], "trunk")
+  for name in g["predictors"]:
+    _assert_every_leaf_nonzero(g["predictors"][name], f"predictors/{name}")
+  for leaf in _leaves(g["decoders"]):
+    assert np.all(leaf == 0)
+
+
+def test_no_gradient_flows_through_regression_targets(setup):
+  _, model, params, x = setup
+  rng = jax.random.key(2)
+  h_fixed = jax.tree.map(np.asarray, ts.full_pass(model, params, x))
+
+  def loss_with_constant_targets(p):
+    preds = ts.align_predictions(model, p, x, ts.full_pass(model, p, x), rng)
+    return _mean({n: losses.align_loss(pred, tokenizers.gather_tokens(h_fixed[n.split("->")[1]], mask))
+                  for n, (pred, _, mask) in preds.items()})
+
+  g_step = jax.jit(jax.grad(lambda p: _mean(ts.align_losses(model, p, x, rng))))(params)
+  g_const = jax.jit(jax.grad(loss_with_constant_targets))(params)
+  for a, b in zip(_leaves(g_step), _leaves(g_const)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8)
+
+
+def test_mae_gradient_reaches_every_encoder_decoder_and_trunk(setup):
+  _, model, params, x = setup
+  g = jax.jit(jax.grad(lambda p: _mean(ts.mae_losses(model, p, x, jax.random.key(3)))))(params)
+  for group in ("encoders", "decoders"):
+    assert set(g[group]) == {"xela", "dtact9", "tac02", "gsmini"}
+    for sensor in g[group]:
+      _assert_every_leaf_nonzero(g[group][sensor], f"{group}/{sensor}")
+  _assert_every_leaf_nonzero(g["trunk"], "trunk")
+  for leaf in _leaves(g["predictors"]):
+    assert np.all(leaf == 0)
+
+
+def test_visible_target_tokens_ignore_masked_values(setup):
+  _, model, params, x = setup
+  rng = jax.random.key(4)
+  for literal in (False, True):
+    preds = ts.align_predictions(model, params, x, ts.full_pass(model, params, x), rng,
+                                 target_from_full_pass=literal)
+    for name, (pred, _, mask) in preds.items():
+      src, tgt = name.split("->")
+      spec = model.spec(tgt)
+      patches = np.array(tokenizers.patchify(spec, x[tgt]))
+      for b in range(patches.shape[0]):
+        patches[b, np.asarray(mask[b])] += 3.0  # perturb only the masked target patches
+      x2 = dict(x, **{tgt: tokenizers.unpatchify(spec, jnp.asarray(patches), x[tgt].shape[1:])})
+      pred2 = ts.align_predictions(model, params, x2, ts.full_pass(model, params, x2), rng,
+                                   target_from_full_pass=literal)[name][0]
+      if literal:  # the literal reading leaks masked tokens through the full pass
+        assert not np.allclose(pred, pred2, atol=1e-4), name
+      else:
+        np.testing.assert_allclose(pred, pred2, rtol=1e-6, atol=1e-6, err_msg=name)
+
+
+def test_alpha_zero_leaves_predictors_untouched(setup):
+  cfg, model, params, x = setup
+  cfg = cfg.copy_and_resolve_references()
+  cfg.align_weight_max = 0.0  # the "MAE (ours)" baseline switch
+  tx = optimizer.make_optimizer(cfg.optim, cfg.total_steps)
+  state = ts.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  step = jax.jit(ts.make_train_step(model, tx, cfg))
+  batch = synthetic_batch(model, 4, seed=1)
+  for _ in range(3):
+    state, metrics = step(state, batch, jax.random.key(5))
+  assert float(metrics["alpha"]) == 0.0
+  for a, b in zip(_leaves(params["predictors"]), _leaves(state.params["predictors"])):
+    np.testing.assert_array_equal(a, b)
+  for group in ("encoders", "trunk", "decoders"):
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(params[group]), _leaves(state.params[group]))), group
+
+
+@pytest.fixture(scope="module")
+def tiny_step(setup):
+  cfg, model, _, _ = setup
+  tx = optimizer.make_optimizer(cfg.optim, cfg.total_steps)
+  return tx, jax.jit(ts.make_train_step(model, tx, cfg))
+
+
+def test_predictors_train_once_alpha_is_positive(setup, tiny_step):
+  cfg, model, params, _ = setup
+  tx, step = tiny_step
+  state = ts.TrainState(step=jnp.ones((), jnp.int32), params=params, opt_state=tx.init(params))
+  state, metrics = step(state, synthetic_batch(model, 4), jax.random.key(6))
+  assert float(metrics["alpha"]) > 0
+  for name in params["predictors"]:
+    assert any(not np.array_equal(a, b) for a, b in
+               zip(_leaves(params["predictors"][name]), _leaves(state.params["predictors"][name]))), name
+
+
+def test_mae_loss_halves_in_200_steps_on_a_fixed_batch(setup, tiny_step):
+  cfg, model, params, _ = setup
+  tx, step = tiny_step
+  state = ts.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  batch = jax.tree.map(jnp.asarray, synthetic_batch(model, 4, seed=7))
+  maes = []
+  for _ in range(200):
+    state, metrics = step(state, batch, jax.random.key(8))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    maes.append(float(metrics["mae"]))
+  assert np.mean(maes[-10:]) <= 0.5 * np.mean(maes[:5]), (maes[:5], maes[-10:])

@@ -1,0 +1,55 @@
+"""Tokenizers round-trip exactly; masking has static sizes and varies across samples and steps."""
+
+import jax
+import numpy as np
+import pytest
+
+from htt_jax import sensors, tokenizers
+
+
+@pytest.mark.parametrize("name", ["gsmini", "dtact9", "xela", "tac02", "gelsight"])
+def test_patchify_roundtrip_is_exact(name):
+  spec = sensors.get(name)
+  shape = (spec.frames_per_window, 48, 64, 3) if spec.is_optical else (spec.frames_per_window, spec.channels)
+  x = np.random.default_rng(0).normal(size=(3,) + shape).astype(np.float32)
+  patches = tokenizers.patchify(spec, x)
+  n_time = spec.frames_per_window // spec.patch_time
+  expected_n = n_time * (48 // 16) * (64 // 16) if spec.is_optical else n_time
+  assert patches.shape == (3, expected_n, spec.patch_dim() if spec.is_optical else spec.patch_time * spec.channels)
+  np.testing.assert_array_equal(np.asarray(tokenizers.unpatchify(spec, patches, shape)), x)
+
+
+def test_optical_patch_holds_one_tubelet():
+  spec = sensors.get("gsmini")
+  x = np.zeros((1, 4, 32, 32, 3), np.float32)
+  x[0, 2:4, 16:32, 0:16, :] = 1.0  # second tubelet, bottom-left patch
+  patches = np.asarray(tokenizers.patchify(spec, x))
+  lit = np.flatnonzero(patches[0].sum(-1))
+  assert lit.tolist() == [1 * 4 + 2 * 1 + 0]  # (t=1, row=1, col=0) in (t, row, col) order
+  assert patches[0, lit[0]].min() == 1.0
+
+
+def test_paper_token_counts():
+  assert sensors.get("gsmini").num_tokens(224) == 392
+  assert sensors.get("dtact9").num_tokens(224) == 392
+  assert sensors.get("xela").num_tokens() == 5
+  assert sensors.get("tac02").num_tokens() == 10
+  assert [sensors.get(s).frames_per_window for s in ("gsmini", "xela", "tac02")] == [4, 20, 40]
+
+
+@pytest.mark.parametrize("n,ratio", [(392, 0.75), (392, 0.9), (5, 0.6), (5, 0.8), (10, 0.6), (10, 0.8), (32, 0.9)])
+def test_masking_sizes_and_partition(n, ratio):
+  keep, mask = tokenizers.random_masking(jax.random.key(0), 8, n, ratio)
+  keep, mask = np.asarray(keep), np.asarray(mask)
+  assert mask.shape == (8, int(round(ratio * n)))
+  assert keep.shape == (8, n - int(round(ratio * n)))
+  for k, m in zip(keep, mask):
+    assert sorted(np.concatenate([k, m]).tolist()) == list(range(n))
+
+
+def test_masking_differs_across_samples_and_steps():
+  keep_a, _ = tokenizers.random_masking(jax.random.key(0), 16, 392, 0.75)
+  keep_b, _ = tokenizers.random_masking(jax.random.fold_in(jax.random.key(0), 1), 16, 392, 0.75)
+  sets_a = {frozenset(np.asarray(k).tolist()) for k in keep_a}
+  assert len(sets_a) == 16  # every sample has its own mask
+  assert not np.array_equal(np.sort(keep_a, 1), np.sort(keep_b, 1))  # and every step
