@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from data_pipelines import hpt_store, ingest, ingest_export, ingest_timeline, slip_labels
+from data_pipelines import hpt_store, ingest, ingest_export, ingest_timeline, recording_spec, slip_labels
 from data_pipelines.episode import Episode
 from data_pipelines.ingest_logs import RecordingError
 from data_pipelines.recording_spec import SpecError
@@ -370,3 +370,16 @@ def test_sensor_registered_inline_in_the_spec_travels_with_the_data(tmp_path):
   np.testing.assert_array_equal(win.reference["inline_pad"], values[0])
   i = _first(type("E", (), {"timestamps": {"inline_pad": t}})(), "inline_pad", win.start_time)
   np.testing.assert_array_equal(win.frames["inline_pad"], values[i:i + 10])
+
+
+def test_example_spec_parses_and_registers_its_sensors():
+  root = pathlib.Path(__file__).resolve().parents[1]
+  spec = recording_spec.load(root / "examples" / "recording.yaml")
+  assert set(spec.registered) == {"press6", "pad4"} and sensors.get("press6").frames_per_window == 10
+  grasp, slip, pad = spec.episodes
+  assert (grasp.split, grasp.sensors, grasp.sources["xela"].time_scale) == ("pretrain", ("dtact9", "xela"), 1e-3)
+  assert grasp.sources["xela"].columns[:4] == ("x0", "y0", "z0", "x1")
+  assert (slip.slip, slip.ft.rate_hz, slip.sources["gsmini"].kind, slip.fold) == ("derive", 500.0, "images", "test")
+  assert slip.sources["gsmini"].reference.file.name == "gsmini_background.png"
+  assert pad.sources["press6"].kind == "npz" and pad.sources["press6"].reference.first_frames == 2
+  assert spec.pairs == (("xela", "dtact9"),) and spec.slip_params.threshold == 8.0
