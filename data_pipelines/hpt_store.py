@@ -50,8 +50,12 @@ or with zarr-python; nothing needs this module.
         windows/slip        [W, S] int8   slip class of that sample; -1 if none
 
 Arrays are chunked along their first axis, compressed (blosc lz4) and checksummed (crc32c on
-every chunk and every shard index, see `zarr_arrays`). Every folder also has a zarr.json group
-node so zarr-python can walk the hierarchy.
+every chunk and every shard index, see `zarr_arrays`). Every chunk is stored, so a plain reader
+should open with `"fill_missing_data_reads": False` to turn a missing chunk into an error
+instead of zeros. Every folder also has a zarr.json group node so zarr-python can walk the
+hierarchy. A window of sensor s in shard k is read as
+`frames[first_frame[w, j] : first_frame[w, j] + frames_per_window]` with
+j = shard.json["sensors"].index(s), minus `reference[windows/reference[w, j]]`.
 """
 
 from __future__ import annotations
@@ -720,6 +724,12 @@ class HPTDataset:
         raise StoreError(f"{path}: cannot read rows [{first}, {first + fpw}) (shard file "
                          f"{zarr_arrays.chunk_file(path, store, first)}): {e}") from None
     return out
+
+  def reference_keys(self, sensor: str, window_ids: Sequence[int]) -> list[tuple[int, int]]:
+    """(shard index, reference row) per window: equal keys mean the same reference frame."""
+    j = self._check_sensors([sensor])[0]
+    ids = np.asarray(window_ids, np.int64).reshape(-1)
+    return list(zip(self._w_shard[ids].tolist(), self._w_reference[ids, j].tolist()))
 
   def read_references(self, sensor: str, window_ids: Sequence[int]) -> np.ndarray:
     """Non-contact reference frames [n, *frame_shape] of `sensor` for each window."""

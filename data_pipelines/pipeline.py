@@ -19,7 +19,6 @@ next batch index: `get_state()` is a small JSON-able dict, and `set_state()` res
 from __future__ import annotations
 
 import collections
-import sys
 from typing import Callable, Sequence
 
 import grain
@@ -87,8 +86,7 @@ class _Reader:
 
   def _references(self, sensor: str, ids: np.ndarray) -> list[np.ndarray]:
     ds = self.dataset
-    j = ds.sensor_names.index(sensor)
-    keys = [(int(ds._w_shard[w]), sensor, int(ds._w_reference[w, j])) for w in ids]  # pylint: disable=protected-access
+    keys = [(sensor,) + k for k in ds.reference_keys(sensor, ids)]
     missing = [n for n, k in enumerate(keys) if k not in self._refs]
     if missing:
       fetched = ds.read_references(sensor, ids[missing])
@@ -180,7 +178,8 @@ def pretrain_dataset(dataset_dir, *, pairs: Sequence[Sequence[str]], batch_size:
   Returns:
     A grain.IterDataset of `{pair_name: {sensor: float32 [b, T, ...]}}`, optical windows
     [b, T, image_size, image_size, 3], taxel windows [b, T, C]: reference-subtracted and
-    normalised with the manifest statistics.
+    normalised with the manifest statistics. Look pairs and sensors up by name: with workers,
+    grain returns the dicts with sorted keys.
   """
   per_process = _check_sharding(batch_size, process_index, process_count)
   pairs = [tuple(p) for p in pairs]

@@ -49,7 +49,8 @@ def _identify(batch, expected):
     taxel, optical = pair
     got = []
     for i in range(len(batch[name][taxel])):
-      match = [w for w, e in expected.items() if taxel in e and np.array_equal(e[taxel], batch[name][taxel][i])]
+      sample = batch[name][taxel][i]
+      match = [w for w, e in expected.items() if taxel in e and np.array_equal(e[taxel], sample)]
       assert len(match) == 1
       np.testing.assert_array_equal(batch[name][optical][i], expected[match[0]][optical])
       got.append(match[0])
@@ -225,3 +226,18 @@ def test_bad_selections_raise_naming_the_manifest(root):
     _pretrain(root, batch_size=7)
   with pytest.raises(ValueError, match="process_count"):
     _pretrain(root, batch_size=8, process_count=3)
+
+
+def test_iterator_state_round_trips_through_an_orbax_checkpoint(root, tmp_path):
+  import grain
+  import orbax.checkpoint as ocp
+  it = iter(_pretrain(root, seed=7))
+  _take(it, 2)
+  with ocp.CheckpointManager(tmp_path / "ckpt") as mngr:
+    mngr.save(2, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
+    mngr.wait_until_finished()
+  expect = _take(it, 2)
+  resumed = iter(_pretrain(root, seed=7))
+  with ocp.CheckpointManager(tmp_path / "ckpt") as mngr:
+    mngr.restore(2, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(resumed)))
+  assert all(_equal(x, y) for x, y in zip(_take(resumed, 2), expect))

@@ -11,6 +11,7 @@ import pytest
 import tensorstore as ts
 
 from data_pipelines import hpt_store, zarr_arrays
+from data_pipelines.channel_stats import ChannelStats
 from data_pipelines.episode import SPLITS
 from data_pipelines.zarr_arrays import StoreError
 from htt_jax import sensors
@@ -95,13 +96,25 @@ def test_norm_stats_are_per_channel_stats_of_reference_subtracted_frames(dataset
   for s in ds.sensor_names:
     pre = [e for e in episodes.values() if e.split == "pretrain" and s in e.sensors]
     assert pre, s
-    diff = np.concatenate([(e.frames[s].astype(np.float64) - e.reference[s]).reshape(-1, ds.frame_shapes[s][-1])
-                           for e in pre])
+    c = ds.frame_shapes[s][-1]
+    diff = np.concatenate([(e.frames[s].astype(np.float64) - e.reference[s]).reshape(-1, c) for e in pre])
     mean, std = ds.norm_stats[s]
     assert mean.dtype == std.dtype == np.float32
     np.testing.assert_allclose(mean, diff.mean(0), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(std, np.maximum(diff.std(0), 0) + (diff.std(0) < 1e-6), rtol=1e-5)
+    np.testing.assert_allclose(std, np.where(diff.std(0) < 1e-6, 1.0, diff.std(0)), rtol=1e-5)
     assert ds.manifest["norm_stats"][s]["source"] == "pretrain"
+
+
+def test_channel_stats_merge_equals_one_pass_and_constant_channels_get_unit_std():
+  rng = np.random.default_rng(0)
+  x = np.concatenate([rng.normal(1e4, 3.0, (5000, 2)), np.full((5000, 1), 7.0)], axis=1)
+  acc = ChannelStats.empty(3)
+  for part in np.array_split(x, 7):
+    acc = acc.merge(ChannelStats.of(part))
+  mean, std = acc.mean_std()
+  np.testing.assert_allclose(mean, x.mean(0), rtol=1e-6)
+  np.testing.assert_allclose(std[:2], x.std(0)[:2], rtol=1e-4)
+  assert std[2] == 1.0
 
 
 def test_norm_stats_fall_back_to_all_data_of_a_sensor_absent_from_pretraining(tmp_path):
