@@ -23,6 +23,15 @@ from htt_jax import sensors
 OPTICAL = (24, 32, 3)
 
 
+@pytest.fixture(autouse=True)
+def _restore_registry():
+  """Sensors a spec registers stay out of other tests' registry."""
+  saved = dict(sensors._REGISTRY)
+  yield
+  sensors._REGISTRY.clear()
+  sensors._REGISTRY.update(saved)
+
+
 def _episode(i: int, pair=("xela", "dtact9"), seconds=1.2, split="pretrain", wrench=False) -> Episode:
   """Episode with mid-period stamps, windows every 0.1 s, optional slip-rig wrench at 500 Hz."""
   rng = np.random.default_rng(i)
@@ -383,3 +392,32 @@ def test_example_spec_parses_and_registers_its_sensors():
   assert slip.sources["gsmini"].reference.file.name == "gsmini_background.png"
   assert pad.sources["press6"].kind == "npz" and pad.sources["press6"].reference.first_frames == 2
   assert spec.pairs == (("xela", "dtact9"),) and spec.slip_params.threshold == 8.0
+
+
+def test_video_without_timestamps_file_uses_container_times_and_npy_logs(tmp_path):
+  ep = _episode(8)
+  spec_path = ingest_export.export_recording([ep], tmp_path / "rec", optical="video")
+  spec = yaml.safe_load(spec_path.read_text())
+  cam = spec["episodes"][0]["sensors"]["dtact9"]
+  del cam["timestamps"]
+  cam["time_offset_s"] = 0.0  # container times start at 0 s on the episode clock
+  # The xela log as NPY [N, 1 + C] with time in column 0.
+  csv = np.loadtxt(tmp_path / "rec" / "ep0000" / "xela.csv", delimiter=",", skiprows=1)
+  np.save(tmp_path / "rec" / "ep0000" / "xela.npy", csv)
+  xela = spec["episodes"][0]["sensors"]["xela"]
+  xela.pop("csv"), xela.pop("time_column")
+  xela["npy"] = "ep0000/xela.npy"
+  del spec["episodes"][0]["window_starts_s"]
+  spec_path.write_text(yaml.safe_dump(spec))
+  summary = ingest.ingest(spec_path, tmp_path / "out", progress=False)
+  report = summary["per_episode"][0]
+  assert report["recorded"] == {"dtact9": 24, "xela": 120} and report["gaps"] == {"dtact9": 0, "xela": 0}
+  assert abs(report["grid_origin_s"]["dtact9"]) < 1e-9  # frame k at k / 20 s exactly
+  assert summary["windows"] == 6 and summary["windows_dropped"] == 0  # every 0.2 s from 0 s
+  ds = hpt_store.open_dataset(tmp_path / "out")
+  for w in range(ds.num_windows):
+    win = ds.read_window(w)
+    k = int(round(win.start_time * 20))
+    i = _first(ep, "xela", win.start_time)
+    np.testing.assert_array_equal(win.frames["xela"], ep.frames["xela"][i:i + 20])
+    assert np.abs(win.frames["dtact9"].astype(float) - ep.frames["dtact9"][k:k + 4]).mean() < 5

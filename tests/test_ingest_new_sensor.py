@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 import yaml
 
 from data_pipelines import hpt_store, pipeline, validate
@@ -29,6 +30,15 @@ from htt_jax import sensors, train_step
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OBJECTS = ("point_probe", "edge", "disc")
+
+
+@pytest.fixture(autouse=True)
+def _restore_registry():
+  """Sensors a spec registers stay out of other tests' registry."""
+  saved = dict(sensors._REGISTRY)
+  yield
+  sensors._REGISTRY.clear()
+  sensors._REGISTRY.update(saved)
 
 
 def _pressure_episode(rng, shape: str, seconds=1.6, rate=50.0):
