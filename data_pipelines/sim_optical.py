@@ -93,7 +93,7 @@ def configure_worker_jax(threads: int = 1, cache_dir: str | None = None) -> None
                                f" intra_op_parallelism_threads={threads}").strip()
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
   import jax
-  cache_dir = cache_dir or os.path.join(
+  cache_dir = cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
       os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "htt_jax", "jax_compile")
   try:
     os.makedirs(cache_dir, exist_ok=True)

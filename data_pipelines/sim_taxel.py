@@ -39,7 +39,8 @@ class TaxelModel:
     lag_s: first-order time constant of the skin.
     offset_mean, offset_std: (3,) per-axis baseline offset and its spread over taxels.
     noise_std: white noise std (output units); drift_std: random-walk std per sqrt(s);
-      thermal_drift: std of the per-episode linear drift over the episode (output units / s).
+      thermal_drift: std of the per-episode common-mode (temperature) drift rate of every channel
+        (output units / s).
     quantum: output resolution (0 = continuous).
     normal_stiffness, shear_stiffness: the skin's Winkler moduli, N/mm^3.
     friction_scale: multiplies the object's friction (skin material).
@@ -87,13 +88,13 @@ XELA = TaxelModel(
     name="xela", rows=4, cols=4, pitch_mm=4.7, kernel_sigma_mm=2.6, shear_sigma_mm=2.4,
     gain_z=260.0, gain_xy=180.0, geometric_crosstalk=0.18, mixing_std=0.06, lag_s=0.015,
     offset_mean=(0.0, 0.0, 30000.0), offset_std=(900.0, 900.0, 1500.0), noise_std=4.0,
-    drift_std=3.0, thermal_drift=12.0, quantum=1.0, normal_stiffness=0.6, shear_stiffness=0.35,
+    drift_std=2.0, thermal_drift=3.0, quantum=1.0, normal_stiffness=0.6, shear_stiffness=0.35,
     friction_scale=0.85)
 TAC02 = TaxelModel(
     name="tac02", rows=5, cols=5, pitch_mm=3.5, kernel_sigma_mm=1.7, shear_sigma_mm=1.6,
     gain_z=1.0, gain_xy=1.0, geometric_crosstalk=0.08, mixing_std=0.03, lag_s=0.005,
     offset_mean=(0.0, 0.0, 0.0), offset_std=(0.03, 0.03, 0.05), noise_std=0.004,
-    drift_std=0.004, thermal_drift=0.01, quantum=0.0, normal_stiffness=0.8, shear_stiffness=0.45,
+    drift_std=0.003, thermal_drift=0.004, quantum=0.0, normal_stiffness=0.8, shear_stiffness=0.45,
     friction_scale=0.9)
 MODELS = {m.name: m for m in (XELA, TAC02)}
 
