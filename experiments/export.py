@@ -1,0 +1,18 @@
+"""Export the backbone (encoders + trunk) of a pretraining workdir's latest checkpoint.
+
+  python -m experiments.export --workdir runs/htt_cpu     # writes runs/htt_cpu/backbone
+"""
+
+from absl import app, flags
+
+flags.DEFINE_string("workdir", None, "a pretraining workdir", required=True)
+
+
+def main(argv):
+  del argv
+  from htt_jax import trainer
+  print(trainer.export_from_workdir(flags.FLAGS.workdir))
+
+
+if __name__ == "__main__":
+  app.run(main)

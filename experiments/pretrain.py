@@ -1,0 +1,37 @@
+"""Pretrain HTT.
+
+  python -m experiments.pretrain --config experiments/configs/htt_cpu.py --workdir runs/cpu
+  python -m experiments.pretrain --config experiments/configs/htt_tiny.py --workdir /tmp/t \
+      --config.total_steps=20 --config.data.root=/path/to/hpt_store
+
+Multi-process (one process per host, or several on one machine over loopback):
+  python -m experiments.pretrain ... --coordinator 127.0.0.1:1234 --num_processes 2 --process_id 0
+"""
+
+from absl import app, flags
+from ml_collections import config_flags
+
+config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config", lock_config=True)
+flags.DEFINE_string("workdir", "runs/htt_cpu", "checkpoints, metrics, figures and the backbone go here")
+flags.DEFINE_string("coordinator", "", "host:port of process 0 for jax.distributed (multi-process)")
+flags.DEFINE_integer("num_processes", 1, "number of processes (multi-process runs)")
+flags.DEFINE_integer("process_id", 0, "this process's index (multi-process runs)")
+flags.DEFINE_integer("heartbeat_timeout_s", 60, "multi-process: a lost peer ends the run after this long")
+
+
+def main(argv):
+  del argv
+  import jax
+
+  f = flags.FLAGS
+  if f.coordinator:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=f.coordinator, num_processes=f.num_processes,
+                               process_id=f.process_id,
+                               heartbeat_timeout_seconds=f.heartbeat_timeout_s)
+  from htt_jax import trainer
+  trainer.train(f.config, f.workdir)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,111 @@
+"""Pictures a person can open: MAE reconstructions per sensor, and loss curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from htt_jax import tokenizers
+from htt_jax.model import HTT
+
+
+def reconstruct(model: HTT, params, sensor: str, x, rng):
+  """(input, masked input, reconstruction) for a model-ready batch of one sensor.
+
+  The decoder predicts norm-pix patches; they are mapped back with each true patch's mean and
+  standard deviation, as in MAE's visualisations. Visible patches are shown as they are.
+  """
+  spec = model.spec(sensor)
+  patches = tokenizers.patchify(spec, x)
+  b, n, _ = patches.shape
+  keep, mask = tokenizers.random_masking(rng, b, n, spec.mae_mask_ratio)
+  z = model.trunk(params, model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches, keep), keep))
+  pred = model.decode(params, sensor, z, keep, mask)
+  true_masked = tokenizers.gather_tokens(patches, mask)
+  mean = true_masked.mean(-1, keepdims=True)
+  std = jnp.sqrt(true_masked.var(-1, keepdims=True) + 1e-6)
+  rows = jnp.arange(b)[:, None]
+  recon = patches.at[rows, mask].set(pred * std + mean)
+  masked = patches.at[rows, mask].set(0.0)
+  shape = x.shape[1:]
+  return x, tokenizers.unpatchify(spec, masked, shape), tokenizers.unpatchify(spec, recon, shape)
+
+
+def _as_image(window_TxHxWx3):
+  frame = np.asarray(window_TxHxWx3)[-1]
+  lo, hi = np.percentile(frame, [1, 99])
+  return np.clip((frame - lo) / max(hi - lo, 1e-6), 0, 1)
+
+
+def save_reconstructions(path, model: HTT, results: dict, step: int, samples: int = 2) -> Path:
+  """results: sensor -> (input, masked, reconstruction) batches. One row per sensor sample."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  rows = [(s, i) for s in results for i in range(min(samples, results[s][0].shape[0]))]
+  fig, axes = plt.subplots(len(rows), 3, figsize=(9, 2.4 * len(rows)), squeeze=False)
+  for r, (sensor, i) in enumerate(rows):
+    spec = model.spec(sensor)
+    for c, (title, arr) in enumerate(zip(("input", "masked", "reconstruction"), results[sensor])):
+      ax = axes[r, c]
+      a = np.asarray(arr[i])
+      if spec.is_optical:
+        ax.imshow(_as_image(a))
+      else:
+        ax.imshow(a.T, aspect="auto", cmap="coolwarm", vmin=-np.abs(results[sensor][0][i]).max(),
+                  vmax=np.abs(results[sensor][0][i]).max())
+        ax.set_xlabel("frame")
+      ax.set_title(f"{sensor} {title}" + (" (last frame)" if spec.is_optical else " (channels x time)"),
+                   fontsize=8)
+      ax.set_xticks([]) if spec.is_optical else None
+      ax.set_yticks([])
+  fig.suptitle(f"MAE reconstructions at step {step}")
+  fig.tight_layout()
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+  return path
+
+
+def save_loss_curves(path, records: list[dict]) -> Path | None:
+  """Loss curves from metrics.jsonl records: MAE per sensor, alignment per pair, alpha."""
+  if not records:
+    return None
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  steps = [r["step"] for r in records]
+  fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+  for key in sorted(records[-1]):
+    series = [r.get(key, np.nan) for r in records]
+    if key.startswith("mae/"):
+      axes[0].plot(steps, series, label=key[4:])
+    elif key.startswith("align/"):
+      axes[1].plot(steps, series, label=key[6:])
+  axes[2].plot(steps, [r["alpha"] for r in records], label="alpha")
+  axes[2].plot(steps, [r["lr"] * 1e3 for r in records], label="lr x 1e3")
+  for ax, title in zip(axes, ("MAE loss per sensor", "alignment loss per ordered pair", "schedules")):
+    ax.set_title(title)
+    ax.set_xlabel("step")
+    ax.legend(fontsize=8)
+  axes[0].set_yscale("log")
+  fig.tight_layout()
+  path = Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(path, dpi=80)
+  plt.close(fig)
+  return path
+
+
+def reconstruct_fn(model: HTT):
+  """A jitted `(params, sensor_batches, rng) -> {sensor: (input, masked, recon)}`."""
+  def fn(params, x_by_sensor, rng):
+    return {s: reconstruct(model, params, s, x, jax.random.fold_in(rng, i))
+            for i, (s, x) in enumerate(sorted(x_by_sensor.items()))}
+  return jax.jit(fn)
