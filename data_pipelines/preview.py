@@ -68,11 +68,17 @@ def read_episode(dataset_dir, episode_id: str) -> dict:
 
 
 def normal_proxy(sensor: str, frames: np.ndarray, reference: np.ndarray) -> np.ndarray:
-  """[T] a sensor's contact-strength signal: sum of taxel z channels, or mean |frame - reference|."""
+  """[T] a sensor's contact-strength signal: sum of taxel z channels, or mean |frame - reference|.
+
+  Optical differences are averaged over 4 x 4 blocks before the magnitude is taken, so camera
+  noise (zero-mean) mostly cancels and a contact-free frame reads close to 0.
+  """
   spec = sensor_registry.get(sensor)
   diff = frames.astype(np.float32) - reference.astype(np.float32)
   if spec.is_optical:
-    return np.abs(diff).mean(axis=(1, 2, 3))
+    t, h, w, c = diff.shape
+    blocks = diff[:, : h // 4 * 4, : w // 4 * 4].reshape(t, h // 4, 4, w // 4, 4, c).mean(axis=(2, 4))
+    return np.abs(blocks).mean(axis=(1, 2, 3))
   return diff.reshape(len(diff), -1, 3)[..., 2].sum(-1)
 
 

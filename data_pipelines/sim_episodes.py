@@ -41,6 +41,7 @@ class SideResult:
     area: [T] contact area, mm^2.
     slip_fraction: [T] fraction of the contact area that slips.
     cells: [c, 2] (x, y) of the cells that are ever in contact, mm.
+    cell_index: [c] their flat indices in the pad grid.
     pressure: [T, c] N/mm^2 on those cells; traction: [T, c, 2] N/mm^2.
     stretch: [T, c, 2] gel surface tangential displacement, mm.
     zero: height offset (mm) that puts the first touch at depth 0; share: gel's share of the

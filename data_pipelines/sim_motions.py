@@ -167,7 +167,7 @@ def _lead_in(rng: np.random.Generator) -> float:
 
 
 def force_rig_track(rng: np.random.Generator, t: np.ndarray, *, max_force: float = 40.0,
-                    max_shear_mm: float = 1.0, pad_mm: tuple[float, float] = (18.0, 14.0)) -> Track:
+                    max_shear_mm: float = 0.8, pad_mm: tuple[float, float] = (18.0, 14.0)) -> Track:
   """A 4-s force-rig episode: the probe presses, shears and twists through random keyframes.
 
   Keyframes every 0.3-0.8 s set a normal force (0.5-40 N), a tangential offset of the probe

@@ -227,7 +227,7 @@ class OpticalRenderer:
       comp = np.maximum(comp, 0.85 * spread)
       comp = cv2.GaussianBlur(comp, (0, 0), max(0.5, 0.08 / px))
       comp = self._warp(comp, 0.5 * shift)  # the camera sees the gel's bulk, sheared by half
-      dark = 1.0 - np.exp(-comp / 0.3)
+      dark = 1.0 - np.exp(-comp / 0.5)  # saturates over ~1 mm of compression
       gy, gx = np.gradient(comp, px)
       shade = 1.0 + 0.35 * np.tanh(0.8 * gx - 0.5 * gy)  # side light catches slopes
       tint = np.array([0.98, 1.0, 1.04], np.float32)  # compressed gel looks slightly cooler

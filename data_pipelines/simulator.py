@@ -18,10 +18,12 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from data_pipelines import sim_objects
+from data_pipelines.episode import SPLITS
 from data_pipelines.sim_motions import MOTIONS
 from htt_jax import sensors as sensor_registry
 
@@ -68,8 +70,9 @@ PRESETS = {p.name: p for p in (
            gelsight_pretrain_episodes=2, classification_episodes=2, classification_seconds=1.0,
            rig_episodes_per_probe=1, rig_seconds=4.0, window_stride_s=0.1, random_objects=8,
            episodes_per_shard=24),
-    Preset("small", (96, 128), pretrain_episodes_per_pair=240, pretrain_seconds=3.0,
-           gelsight_pretrain_episodes=40, classification_episodes=8, classification_seconds=2.0,
+    # 72 x 96: Taxim costs ~2x less than at 96 x 128 and the model's input is 64 x 64 (BUILD_NOTES).
+    Preset("small", (72, 96), pretrain_episodes_per_pair=240, pretrain_seconds=3.0,
+           gelsight_pretrain_episodes=30, classification_episodes=8, classification_seconds=2.0,
            rig_episodes_per_probe=6, rig_seconds=4.0, window_stride_s=0.1, random_objects=400,
            episodes_per_shard=40),
     Preset("large", (240, 320), pretrain_episodes_per_pair=3000, pretrain_seconds=4.0,
@@ -113,8 +116,11 @@ def assign_folds(n: int, rng: np.random.Generator) -> list[str]:
   return [folds[i] for i in rng.permutation(n)]
 
 
-def plan(preset: Preset, seed: int) -> list[EpisodeSpec]:
-  """Every episode of the dataset, in a fixed order (see module docstring)."""
+def plan(preset: Preset, seed: int, splits: Sequence[str] | None = None) -> list[EpisodeSpec]:
+  """Every episode of the dataset, in a fixed order (see module docstring).
+
+  `splits` keeps only those splits' episodes (each episode is the same as in the full plan).
+  """
   rng = np.random.default_rng([seed, 0])
   specs: list[EpisodeSpec] = []
   motions = MOTIONS
@@ -147,12 +153,17 @@ def plan(preset: Preset, seed: int) -> list[EpisodeSpec]:
       for r in range(n):
         add("rig", split, folds[r], (sensor,), ("probe", r % len(sim_objects.PROBES)),
             "slide" if split == "slip" else "press", preset.rig_seconds)
+  if splits is not None:
+    unknown = set(splits) - set(SPLITS)
+    if unknown:
+      raise KeyError(f"unknown splits {sorted(unknown)}; splits are {SPLITS}")
+    specs = [s for s in specs if s.split in splits]
   return specs
 
 
-def shard_jobs(preset: Preset, seed: int) -> list[ShardJob]:
+def shard_jobs(preset: Preset, seed: int, splits: Sequence[str] | None = None) -> list[ShardJob]:
   """The plan cut into shards: consecutive episodes of one split, `episodes_per_shard` each."""
-  specs = plan(preset, seed)
+  specs = plan(preset, seed, splits)
   jobs = []
   for split in ("pretrain", "classification", "force", "slip"):
     mine = [s for s in specs if s.split == split]
@@ -223,7 +234,7 @@ def run_shard(job: ShardJob, out_dir: str) -> dict:
 
 
 def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None = None,
-             progress: bool = True, overwrite: bool = False) -> Path:
+             progress: bool = True, overwrite: bool = False, splits: Sequence[str] | None = None) -> Path:
   """Simulates a complete HPT dataset into `out_dir` and returns its path.
 
   The dataset is built in a sibling temp folder and renamed into place when finalized, so
@@ -236,6 +247,7 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
     workers: processes (default: all cores); 1 runs in this process.
     progress: show a tqdm progress bar.
     overwrite: replace an existing `out_dir`.
+    splits: only these splits (for experiments; the default dataset has all four).
 
   Raises:
     FileExistsError if `out_dir` exists and not `overwrite`; KeyError for an unknown preset.
@@ -248,7 +260,7 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
   if out.exists() and not overwrite:
     raise FileExistsError(f"{out}: already exists (pass overwrite=True / --overwrite to replace it)")
   workers = max(1, int(workers or os.cpu_count() or 1))
-  jobs = shard_jobs(p, seed)
+  jobs = shard_jobs(p, seed, splits)
   # Expensive shards first (optical-heavy), so the pool's tail is short.
   order = sorted(range(len(jobs)), key=lambda i: -_cost(jobs[i]))
   tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
@@ -286,6 +298,8 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
     seconds = time.perf_counter() - t0
     slip = np.sum([r["slip_counts"] for r in results], axis=0)
     provenance = provenance_of(p, seed, workers, seconds, slip)
+    if splits is not None:
+      provenance["only_splits"] = sorted(splits)
     hpt_store.finalize_dataset(tmp, pairs=sensor_registry.PAIRS, provenance=provenance)
     if out.exists():
       shutil.rmtree(out)
