@@ -1,0 +1,43 @@
+"""Probe a backbone (or Scratch) on one downstream task and sensor.
+
+  python -m experiments.probe --backbone runs/htt_cpu/backbone --data ~/.cache/htt_jax/hpt-sim-small-seed0 \
+      --task classification --sensor gsmini --mode linear --seeds 3 --out results/probe_gsmini_cls
+  python -m experiments.probe --backbone scratch --data DATA --task slip --sensor xela \
+      --mode finetune --seeds 3 --out /tmp/scratch_xela_slip --class_balance weights
+
+Writes OUT/result.json, OUT/result.md and pictures (confusion.png or force_scatter.png).
+"""
+
+from absl import app, flags
+
+flags.DEFINE_string("backbone", None, "exported backbone directory, or 'scratch'", required=True)
+flags.DEFINE_string("data", None, "HPT store directory", required=True)
+flags.DEFINE_enum("task", None, ["classification", "force", "slip"], "downstream task", required=True)
+flags.DEFINE_string("sensor", None, "sensor name, e.g. gsmini", required=True)
+flags.DEFINE_enum("mode", "finetune", ["linear", "finetune"],
+                  "linear: frozen backbone + linear head; finetune: E_i + T + MLP head (paper)")
+flags.DEFINE_integer("seeds", 3, "number of seeds (0 .. seeds-1)")
+flags.DEFINE_string("out", None, "output directory", required=True)
+flags.DEFINE_integer("steps", None, "optimiser steps (default: 1000 linear, 300 finetune)")
+flags.DEFINE_integer("batch_size", None, "windows per step (default: 256 linear, 32 finetune)")
+flags.DEFINE_float("lr", None, "peak learning rate (default: 3e-3 linear, 2e-4 finetune)")
+flags.DEFINE_enum("class_balance", "none", ["none", "weights", "sampling"],
+                  "imbalanced classes (slip): inverse-frequency loss weights or balanced sampling")
+flags.DEFINE_string("scratch_config", "experiments/configs/htt_cpu.py",
+                    "architecture of --backbone scratch (a config file's `model` section)")
+flags.DEFINE_string("name", None, "method name in the outputs (default: backbone dir name / Scratch)")
+
+
+def main(argv):
+  del argv
+  f = flags.FLAGS
+  from htt_jax import probes
+  from htt_jax.probe_train import default_config
+  cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
+                       class_balance=f.class_balance)
+  probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
+                   cfg=cfg, scratch_config=f.scratch_config, method_name=f.name)
+
+
+if __name__ == "__main__":
+  app.run(main)
