@@ -1,0 +1,215 @@
+"""Speed of the jitted pretraining step against the machine's measured matmul peak, as JSON.
+
+Usage:
+  python -m benchmarks.step --config experiments/configs/htt_cpu.py --json
+  python -m benchmarks.step --config experiments/configs/htt_paper.py --config.batch_size=8 --json
+  python -m benchmarks.step --config experiments/configs/htt_paper.py --config.model.dtype_mm=bfloat16
+
+The step is the trainer's own (`htt_jax.trainer.build`: mesh, shardings, donated state) fed a
+structured synthetic batch (`htt_jax.synthetic_batch`), so no dataset is needed. Two phases:
+"align" (alpha_t > 0: MAE + alignment branch, the steady state of pretraining) and "mae"
+(alpha_t = 0: the hold phase, where the alignment branch is skipped by `lax.cond`).
+
+Reported: compile time; per phase the median of >= 10 blocked step times after warm-up, paired
+samples/s from it, samples/s of back-to-back (unblocked) dispatch as the trainer runs it, the
+analytic matmul FLOPs of the phase (`htt_jax.flops`), achieved GFLOP/s and MFU against the
+matmul peak measured in the same process just before and after (`benchmarks.peak`; the larger
+of the two is the denominator, so load during one of them cannot inflate MFU); XLA's own
+cost_analysis FLOPs; memory (XLA's buffer assignment, device peak where the backend reports it,
+and the process's max RSS); the 1-minute load average before and after.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+
+def _phase_step(cfg, phase: str) -> int:
+  """A step index whose alpha_t is 0 (mae) or the maximum (align)."""
+  if phase == "mae":
+    return 0
+  if phase == "align":
+    if cfg.align_weight_max <= 0:
+      raise ValueError("phase 'align' needs config.align_weight_max > 0")
+    return cfg.align_hold_steps + max(cfg.align_ramp_steps, 0)
+  raise ValueError(f"unknown phase {phase!r}; use 'align' or 'mae'")
+
+
+def memory_report(compiled) -> dict:
+  """XLA's buffer assignment of the compiled step, and the device/process peaks (bytes)."""
+  import jax
+
+  out = {}
+  try:
+    m = compiled.memory_analysis()
+    out.update({k: int(getattr(m, f"{k}_in_bytes")) for k in
+                ("argument_size", "output_size", "alias_size", "temp_size", "generated_code_size")})
+    out["xla_peak_estimate"] = (out["argument_size"] + out["output_size"] - out["alias_size"]
+                                + out["temp_size"])
+  except Exception as e:  # not every backend implements memory_analysis
+    out["memory_analysis_error"] = repr(e)
+  stats = jax.devices()[0].memory_stats() or {}
+  if "peak_bytes_in_use" in stats:
+    out["device_peak_bytes_in_use"] = int(stats["peak_bytes_in_use"])
+  out["process_max_rss"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+  return out
+
+
+def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -> dict:
+  """Compiles the trainer's step for `cfg` and times it per phase (no peak, no MFU).
+
+  Returns {"compile_s", "xla_flops", "phases": {phase: {...}}, "memory": {...}, ...}.
+  """
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from htt_jax import flops, sharding, trainer
+  from htt_jax.model_summary import xla_flops
+  from htt_jax.synthetic_batch import synthetic_batch
+
+  if steps < 10:
+    raise ValueError(f"--steps={steps}: the median needs at least 10 timed steps")
+  model, _, mesh, abstract, init_fn, step_fn = trainer.build(cfg)
+  out = {"batch_size": cfg.batch_size, "dtype_mm": cfg.model.dtype_mm,
+         "image_size": cfg.model.image_size, "devices": jax.device_count(),
+         "tokens_per_sensor": {s.name: model.num_tokens(s.name) for s in model.specs},
+         "phases": {}}
+  with mesh:
+    batch = sharding.global_batch(mesh, synthetic_batch(model, cfg.batch_size))
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    compiled = step_fn.lower(abstract, batch, key).compile()
+    out["compile_s"] = time.perf_counter() - t0
+    out["xla_flops"] = xla_flops(compiled)
+    state = init_fn(jax.random.key(cfg.seed))
+    step_sharding = abstract.step.sharding
+    for phase in phases:
+      step0 = np.int32(_phase_step(cfg, phase))
+
+      def run(state):
+        # Reset the step so alpha_t stays in this phase; a scalar device_put costs microseconds.
+        return compiled(state.replace(step=jax.device_put(step0, step_sharding)), batch, key)
+
+      for _ in range(warmup):
+        state, metrics = run(state)
+      jax.block_until_ready(state)
+      times = []
+      for _ in range(steps):
+        t0 = time.perf_counter()
+        state, metrics = run(state)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - t0)
+      t0 = time.perf_counter()
+      for _ in range(steps):  # back to back, as the trainer dispatches
+        state, metrics = run(state)
+      jax.block_until_ready((state, metrics))
+      pipelined = (time.perf_counter() - t0) / steps
+      alpha = float(metrics["alpha"])
+      if (alpha > 0) != (phase == "align"):
+        raise AssertionError(f"phase {phase!r} ran with alpha = {alpha}")
+      f = flops.step_flops(model, cfg.batch_size, with_align=phase == "align")["total"]
+      med = statistics.median(times)
+      out["phases"][phase] = {
+          "step_s_median": med, "step_s_min": min(times), "step_s_max": max(times),
+          "step_s_pipelined": pipelined, "samples_per_s": cfg.batch_size / med,
+          "samples_per_s_pipelined": cfg.batch_size / pipelined,
+          "analytic_flops": f, "achieved_gflops": f / med / 1e9, "alpha": alpha,
+          "loss": float(metrics["loss"])}
+    out["memory"] = memory_report(compiled)
+  return out
+
+
+def add_mfu(result: dict, peak: dict) -> dict:
+  """Adds MFU against `peak["peak_gflops"][dtype_mm]` to every phase of a `measure` result."""
+  gflops = peak["peak_gflops"].get(result["dtype_mm"])
+  result["peak_gflops"] = gflops
+  for p in result["phases"].values():
+    p["mfu"] = p["achieved_gflops"] / gflops if gflops else None
+  return result
+
+
+def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(512, 1024, 2048),
+              with_peak=True) -> dict:
+  """Peak, step, peak again, in one process; MFU against the larger peak."""
+  import jax
+
+  from benchmarks import peak as peak_lib
+
+  dtype = cfg.model.dtype_mm
+  res = {"backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
+         "load_avg_1min_before": round(os.getloadavg()[0], 2),
+         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         "matmul_precision": str(jax.config.jax_default_matmul_precision)}
+  peaks = []
+  if with_peak:
+    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False)["peak_gflops"])
+  res.update(measure(cfg, steps=steps, warmup=warmup, phases=phases))
+  if with_peak:
+    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False)["peak_gflops"])
+    res["peak_gflops_before_after"] = [p.get(dtype) for p in peaks]
+    add_mfu(res, {"peak_gflops": {dtype: max(p.get(dtype, 0.0) for p in peaks) or None}})
+  res["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
+  return res
+
+
+def write_json_atomic(path: str, obj) -> None:
+  path = os.path.abspath(path)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+  with os.fdopen(fd, "w") as f:
+    json.dump(obj, f, indent=1)
+  os.replace(tmp, path)
+
+
+def _summary_lines(res: dict) -> list[str]:
+  lines = [f"compile {res['compile_s']:.1f} s | batch {res['batch_size']} | {res['dtype_mm']} | "
+           f"peak {res.get('peak_gflops') or float('nan'):.1f} GFLOP/s | load "
+           f"{res['load_avg_1min_before']} -> {res['load_avg_1min_after']}"]
+  for name, p in res["phases"].items():
+    mfu = p.get("mfu")
+    lines.append(f"{name:5s}: {p['step_s_median'] * 1e3:.1f} ms/step | {p['samples_per_s']:.1f} "
+                 f"samples/s | {p['analytic_flops'] / 1e9:.1f} GFLOP | {p['achieved_gflops']:.1f} "
+                 f"GFLOP/s | MFU {mfu * 100 if mfu else float('nan'):.1f} %")
+  return lines
+
+
+def _define_flags():
+  """Command-line flags (defined only when run as a program, so other benchmarks can import
+  this module's functions)."""
+  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
+  flags.DEFINE_bool("json", False, "print only the JSON result")
+  flags.DEFINE_integer("steps", 12, "timed steps per phase (median over them; at least 10)")
+  flags.DEFINE_integer("warmup", 3, "untimed steps per phase before timing")
+  flags.DEFINE_list("phases", ["align", "mae"], "phases to time: align (alpha > 0), mae (alpha = 0)")
+  flags.DEFINE_list("peak_sizes", ["512", "1024", "2048"], "square matmul sides for the peak")
+  flags.DEFINE_bool("peak", True, "measure the matmul peak (and MFU) in the same process")
+  flags.DEFINE_string("out", "", "also write the JSON here (atomically)")
+
+
+def main(_):
+  f = flags.FLAGS
+  cfg = f.config
+  res = {"config": config_flags.get_config_filename(f["config"]), "overrides": sys.argv[1:]}
+  res.update(benchmark(cfg, steps=f.steps, warmup=f.warmup, phases=tuple(f.phases),
+                       peak_sizes=tuple(int(s) for s in f.peak_sizes), with_peak=f.peak))
+  if f.out:
+    write_json_atomic(f.out, res)
+  if f.json:
+    print(json.dumps(res, indent=1))
+  else:
+    print("\n".join(_summary_lines(res)))
+
+
+if __name__ == "__main__":
+  _define_flags()
+  app.run(main)
