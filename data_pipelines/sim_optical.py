@@ -82,7 +82,7 @@ MODELS = {m.name: m for m in (GSMINI, GELSIGHT, DTACT9)}
 def configure_worker_jax(threads: int = 1, cache_dir: str | None = None) -> None:
   """Sets up JAX in a simulator worker process (call before jax is imported there).
 
-  XLA is kept on `threads` cores so parallel workers do not oversubscribe the machine, and
+  JAX runs on the CPU, XLA on `threads` cores so parallel workers do not oversubscribe the machine, and
   JAX's persistent compilation cache is switched on (Taxim's constructor and renderer compile
   dozens of programs; with the cache a later run starts in a fraction of the time). Only ever
   called in processes the simulator spawned, never in the caller's.
@@ -91,7 +91,8 @@ def configure_worker_jax(threads: int = 1, cache_dir: str | None = None) -> None
   if "intra_op_parallelism_threads" not in flags:
     os.environ["XLA_FLAGS"] = (flags + f" --xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'}"
                                f" intra_op_parallelism_threads={threads}").strip()
-  os.environ.setdefault("JAX_PLATFORMS", "cpu")
+  # The simulator is a CPU program: many workers must not each grab an accelerator's memory.
+  os.environ["JAX_PLATFORMS"] = "cpu"
   import jax
   cache_dir = cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
       os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "htt_jax", "jax_compile")

@@ -75,10 +75,12 @@ PRESETS = {p.name: p for p in (
            gelsight_pretrain_episodes=30, classification_episodes=8, classification_seconds=2.0,
            rig_episodes_per_probe=6, rig_seconds=4.0, window_stride_s=0.1, random_objects=400,
            episodes_per_shard=40),
-    Preset("large", (240, 320), pretrain_episodes_per_pair=3000, pretrain_seconds=4.0,
-           gelsight_pretrain_episodes=400, classification_episodes=30, classification_seconds=3.0,
-           rig_episodes_per_probe=30, rig_seconds=4.0, window_stride_s=0.1, random_objects=4000,
-           episodes_per_shard=40),
+    # Registry resolution; ~38k pretraining windows per pair at 0.05 s stride and ~30 GB of frames
+    # (camera noise keeps optical frames nearly incompressible); made by a many-core host.
+    Preset("large", (240, 320), pretrain_episodes_per_pair=500, pretrain_seconds=4.0,
+           gelsight_pretrain_episodes=100, classification_episodes=12, classification_seconds=3.0,
+           rig_episodes_per_probe=12, rig_seconds=4.0, window_stride_s=0.05, random_objects=2000,
+           episodes_per_shard=20),
 )}
 
 
