@@ -240,7 +240,8 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
   """Simulates a complete HPT dataset into `out_dir` and returns its path.
 
   The dataset is built in a sibling temp folder and renamed into place when finalized, so
-  `out_dir` either does not exist or holds a whole dataset.
+  `out_dir` either does not exist or holds a whole dataset. If another process renames its
+  finished dataset into `out_dir` first, that dataset is kept and returned.
 
   Args:
     out_dir: dataset directory to create.
@@ -303,9 +304,15 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
     if splits is not None:
       provenance["only_splits"] = sorted(splits)
     hpt_store.finalize_dataset(tmp, pairs=sensor_registry.PAIRS, provenance=provenance)
-    if out.exists():
+    if out.exists() and overwrite:
       shutil.rmtree(out)
-    os.rename(tmp, out)
+    try:
+      os.rename(tmp, out)
+    except OSError:
+      if not (out / "manifest.json").exists():
+        raise
+      # Another process finished the same dataset first (two trainers filling one cache).
+      shutil.rmtree(tmp, ignore_errors=True)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
