@@ -15,6 +15,7 @@ Results: result.json (config, per-seed metrics, mean ± std), result.md, and pic
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 from typing import Callable
@@ -36,9 +37,14 @@ def scratch_model(config: ModelConfig, spec) -> HTT:
   return HTT(config, (spec,), ())
 
 
+@functools.lru_cache(maxsize=16)
+def _init_fn(model: HTT):
+  return jax.jit(lambda key: model.init(key, with_heads=False))
+
+
 def scratch_params(model: HTT, seed: int) -> dict:
   """Random E_i + T for one seed (the same init as pretraining uses)."""
-  return model.init(jax.random.fold_in(jax.random.key(seed), 1), with_heads=False)
+  return _init_fn(model)(jax.random.fold_in(jax.random.key(seed), 1))
 
 
 @dataclasses.dataclass
@@ -136,6 +142,7 @@ def run_probe(backbone: str, data_dir, task: str, sensor: str, mode: str, seeds,
   """`python -m experiments.probe`: probe a backbone directory or "scratch"; writes out_dir."""
   from data_pipelines import hpt_store
 
+  log = log or (lambda *a: None)
   store = hpt_store.open_dataset(data_dir)
   if sensor not in store.sensor_specs:
     raise KeyError(f"{store.path / 'manifest.json'}: no sensor {sensor!r}; the store has "

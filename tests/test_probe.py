@@ -1,0 +1,75 @@
+"""Probe runs end to end (files, per-seed metrics, pictures) and finetuning learns a learnable task."""
+
+import json
+
+import numpy as np
+import pytest
+
+from data_pipelines import hpt_store
+from experiments.configs import htt_tiny
+from htt_jax import probes
+from htt_jax.model import ModelConfig
+from htt_jax.probe_data import Fold, TaskData
+from htt_jax.probe_heads import Task
+from htt_jax.probe_train import ProbeConfig, default_config, finetune
+
+from tests.conftest import REPO
+from tests.test_encode import make_backbone
+
+TINY_CONFIG = str(REPO / "experiments" / "configs" / "htt_tiny.py")
+# One finetune configuration for every test here: its jitted step compiles once.
+FINETUNE = ProbeConfig(mode="finetune", steps=40, batch_size=16, lr=1e-3, warmup_steps=4)
+
+
+def test_linear_probe_end_to_end_with_seeds(tiny_dataset, tmp_path):
+  cfg = default_config("linear", steps=50)
+  result = probes.run_probe("scratch", tiny_dataset, "classification", "xela", "linear", [0, 1],
+                            tmp_path / "lin", cfg=cfg, scratch_config=TINY_CONFIG, log=None)
+  saved = json.loads((tmp_path / "lin" / "result.json").read_text())
+  assert saved["summary"]["accuracy"]["values"] == [r["accuracy"] for r in saved["per_seed"]]
+  assert len(saved["per_seed"]) == 2 and saved["method"] == "Scratch"
+  n_test = saved["data"]["test_windows"]
+  for r in saved["per_seed"]:
+    cm = np.asarray(r["confusion"])
+    assert cm.shape == (20, 20) and cm.sum() == n_test
+    assert r["accuracy"] == pytest.approx(100 * np.trace(cm) / n_test)
+  # Scratch re-initialises the backbone per seed: the seeds' random features differ.
+  assert saved["per_seed"][0]["confusion"] != saved["per_seed"][1]["confusion"]
+  assert (tmp_path / "lin" / "confusion.png").stat().st_size > 0
+  assert "top-1 accuracy" in (tmp_path / "lin" / "result.md").read_text()
+  assert result["data"]["train_windows"] > 0
+
+
+def test_finetune_force_probe_of_a_backbone(tiny_dataset, tmp_path):
+  bb_dir = tmp_path / "bb"
+  backbone = make_backbone(tiny_dataset, bb_dir)
+  before = np.asarray(backbone.params["trunk"]["block0"]["mlp"]["fc1"]["kernel"]).copy()
+  result = probes.run_probe(str(bb_dir), tiny_dataset, "force", "xela", "finetune", [0], tmp_path / "ft",
+                            cfg=FINETUNE, log=None)
+  m = result["per_seed"][0]
+  assert m["mae_3d"] == pytest.approx((m["mae_x"] + m["mae_y"] + m["mae_z"]) / 3)
+  assert m["mae_normal"] == m["mae_z"] and m["mae_shear"] == pytest.approx((m["mae_x"] + m["mae_y"]) / 2)
+  assert (tmp_path / "ft" / "force_scatter.png").stat().st_size > 0
+  # Finetuning trains copies: the loaded backbone is as it was (the step donates its inputs).
+  np.testing.assert_array_equal(before, np.asarray(backbone.params["trunk"]["block0"]["mlp"]["fc1"]["kernel"]))
+  with pytest.raises(KeyError, match="experiments.adapt"):
+    probes.backbone_method(backbone, "gelsight", "bb")
+
+
+def test_finetuning_learns_a_learnable_task(tiny_dataset):
+  """Labels = which half of the taxels is pressed harder: finetuned E_i + T + head must learn it."""
+  rng = np.random.default_rng(0)
+  n = 192
+  x = rng.normal(size=(n, 20, 48)).astype(np.float32)
+  y = rng.integers(0, 2, n).astype(np.int32)
+  x[:, :, :24] += np.where(y == 1, 1.0, -1.0)[:, None, None]
+  data = TaskData(sensor="xela", task=Task("classification", 20),
+                  train=Fold(x[:128], y[:128], np.arange(128)), test=Fold(x[128:], y[128:], np.arange(64)),
+                  class_names=tuple(map(str, range(20))), data_dir="synthetic",
+                  norm_stats=(np.zeros(48), np.ones(48)))
+  store = hpt_store.open_dataset(tiny_dataset)
+  method = probes.scratch_method(ModelConfig.from_config(htt_tiny.get_config().model),
+                                 store.sensor_specs["xela"])
+  run = finetune(method.model, method.params_for_seed(0), data, FINETUNE, seed=0)
+  assert run["train_loss_last"] < 0.5 * run["train_loss_first"]
+  assert run["metrics"]["accuracy"] >= 90.0
