@@ -45,29 +45,44 @@ def is_backbone(path) -> bool:
   return (Path(path) / "backbone.json").is_file()
 
 
+def _barrier(name: str) -> None:
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices(name)
+
+
 def export_backbone(path, model: HTT, params, norm_stats: dict, provenance: dict) -> Path:
-  """Writes params['encoders'] and params['trunk'] plus metadata to `path` atomically."""
+  """Writes params['encoders'] and params['trunk'] plus metadata to `path` atomically.
+
+  In a multi-process run every process calls this with host copies of the parameters (Orbax
+  writes them once); process 0 writes the metadata and renames the directory into place.
+  """
   path = Path(path).expanduser().resolve()
-  tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-  shutil.rmtree(tmp, ignore_errors=True)
-  tmp.mkdir(parents=True)
+  tmp = path.parent / f".{path.name}.tmp"
+  primary = jax.process_index() == 0
+  if primary:
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+  _barrier("export_backbone:start")
   tree = jax.tree.map(np.asarray, {k: params[k] for k in BACKBONE_KEYS})
   with ocp.StandardCheckpointer() as ckptr:
     ckptr.save(tmp / "params", tree)
     ckptr.wait_until_finished()
-  info = {
-      "format": BACKBONE_FORMAT,
-      "model": dataclasses.asdict(model.config),
-      "sensors": [dataclasses.asdict(s) for s in model.specs],
-      "pairs": [list(p) for p in model.pairs],
-      "norm_stats": {s: {"mean": np.asarray(m).tolist(), "std": np.asarray(sd).tolist()}
-                     for s, (m, sd) in norm_stats.items()},
-      "provenance": provenance,
-  }
-  (tmp / "backbone.json").write_text(json.dumps(info, indent=1))
-  if path.exists():
-    shutil.rmtree(path)
-  os.replace(tmp, path)
+  if primary:
+    info = {
+        "format": BACKBONE_FORMAT,
+        "model": dataclasses.asdict(model.config),
+        "sensors": [dataclasses.asdict(s) for s in model.specs],
+        "pairs": [list(p) for p in model.pairs],
+        "norm_stats": {s: {"mean": np.asarray(m).tolist(), "std": np.asarray(sd).tolist()}
+                       for s, (m, sd) in norm_stats.items()},
+        "provenance": provenance,
+    }
+    (tmp / "backbone.json").write_text(json.dumps(info, indent=1))
+    if path.exists():
+      shutil.rmtree(path)
+    os.replace(tmp, path)
+  _barrier("export_backbone:done")
   return path
 
 

@@ -40,7 +40,8 @@ def check_compatible(saved_shapes: dict, abstract_tree, where: str) -> None:
   if missing or different:
     lines = [f"{k}: checkpoint {saved_shapes[k]} vs model {want[k]}" for k in different[:5]]
     lines += [f"{k}: not in the checkpoint" for k in missing[:5]]
-    raise CheckpointMismatch(f"{where} was written by another model shape: " + "; ".join(lines))
+    raise CheckpointMismatch(f"{where} was written by another model shape ({len(different)} "
+                             f"parameters differ, {len(missing)} missing): " + "; ".join(lines))
 
 
 def checkpoint_dir(workdir) -> Path:

@@ -224,13 +224,10 @@ def export(workdir, model, params, dataset, cfg, step) -> Path:
   """Writes workdir/backbone (encoders + trunk, config, registry, normalisation stats)."""
   from jax.experimental import multihost_utils
   params = multihost_utils.process_allgather({k: params[k] for k in ("encoders", "trunk")}, tiled=True)
-  path = Path(workdir) / "backbone"
-  if jax.process_index() == 0:
-    backbone_lib.export_backbone(
-        path, model, params, {s: dataset.norm_stats[s] for s in cfg.sensors},
-        provenance={"config": json.loads(cfg.to_json_best_effort()), "step": int(step),
-                    "data": str(dataset.path)})
-  _barrier("export")
+  path = backbone_lib.export_backbone(
+      Path(workdir) / "backbone", model, params, {s: dataset.norm_stats[s] for s in cfg.sensors},
+      provenance={"config": json.loads(cfg.to_json_best_effort()), "step": int(step),
+                  "data": str(dataset.path)})
   log(f"exported the backbone to {path}")
   return path
 

@@ -17,3 +17,16 @@ import jax  # noqa: E402  (after the environment above)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+import pytest  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+  """The simulator's `tiny` preset, generated once per test session."""
+  from data_pipelines import simulator
+  return simulator.generate(tmp_path_factory.mktemp("hpt") / "tiny", preset="tiny", seed=0,
+                            workers=2, progress=False)

@@ -1,0 +1,161 @@
+"""End-to-end pretraining: exact resume after SIGKILL, sharding, export, start-up errors."""
+
+import json
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests import pretrain_runner as pr
+
+K = 3  # checkpoint step; runs are 2K steps
+
+
+@pytest.fixture(scope="module")
+def reference_run(tiny_dataset, tmp_path_factory):
+  workdir = tmp_path_factory.mktemp("ref")
+  pr.run(pr.tiny_args(workdir, tiny_dataset, f"--config.total_steps={2 * K}", "--config.log_every=1",
+                      f"--config.checkpoint_every={K}"))
+  return workdir
+
+
+def test_uninterrupted_run_writes_everything(reference_run):
+  losses = pr.losses(reference_run)
+  assert sorted(losses) == list(range(1, 2 * K + 1))
+  assert all(np.isfinite(v) for v in losses.values())
+  assert sorted(p.name for p in (reference_run / "checkpoints").iterdir() if p.name.isdigit()) == [str(K), str(2 * K)]
+  assert (reference_run / "backbone" / "backbone.json").is_file()
+  assert (reference_run / "figures" / "loss_curves.png").is_file()
+  assert list((reference_run / "tensorboard").iterdir())
+
+
+def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, tiny_dataset, tmp_path):
+  args = pr.tiny_args(tmp_path, tiny_dataset, f"--config.total_steps={2 * K}", "--config.log_every=1",
+                      f"--config.checkpoint_every={K}")
+  killed = pr.run(args, kill_after_checkpoint=K, check=False)
+  assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+  assert max(pr.losses(tmp_path)) >= K
+  resumed = pr.run(args)
+  assert f"resumed from this workdir's checkpoint at step {K}" in resumed.stdout
+  ref, got = pr.losses(reference_run), pr.losses(tmp_path)
+  for step in range(K + 1, 2 * K + 1):
+    assert got[step] == ref[step], (step, got[step], ref[step])  # bitwise on CPU
+
+
+def test_fsdp_mesh_on_4_devices_matches_one_device(tiny_dataset, tmp_path):
+  common = ("--config.total_steps=3", "--config.log_every=1", "--config.batch_size=8",
+            "--config.export_backbone=False")
+  one = tmp_path / "one"
+  four = tmp_path / "four"
+  pr.run(pr.tiny_args(one, tiny_dataset, *common))
+  out = pr.run(pr.tiny_args(four, tiny_dataset, *common, "--config.mesh=(('data', 2), ('fsdp', 2))"),
+               devices=4)
+  assert "mesh {'data': 2, 'fsdp': 2}; 4 device(s)" in out.stdout
+  a, b = pr.losses(one), pr.losses(four)
+  assert sorted(a) == sorted(b) == [1, 2, 3]
+  np.testing.assert_allclose([b[s] for s in a], [a[s] for s in a], rtol=2e-5)
+
+
+def test_backbone_loads_without_training_code_and_reproduces_embeddings(reference_run, tiny_dataset):
+  import jax
+  from data_pipelines import pipeline
+  from htt_jax import checkpointing, model as model_lib
+  from htt_jax.trainer import build
+  import ml_collections
+
+  cfg = ml_collections.ConfigDict(json.loads((reference_run / "config.json").read_text()))
+  cfg.pairs = tuple(tuple(p) for p in cfg.pairs)
+  cfg.mesh = tuple(tuple(a) for a in cfg.mesh)
+  model, _, _, abstract, _, _ = build(cfg)
+  params, _ = checkpointing.restore_params(reference_run, abstract.params, where="test")
+  batch = next(iter(pipeline.task_dataset(tiny_dataset, split="classification", fold=None, sensor="gsmini",
+                                          batch_size=2, image_size=cfg.model.image_size, seed=0,
+                                          shuffle=False, repeat=False)))
+  x = batch["x"]
+  expected = np.asarray(jax.jit(lambda p, x: model_lib.embed(model, p, "gsmini", x))(params, x))
+  np.save(reference_run / "x.npy", x)
+  child = f"""
+import sys, numpy as np, jax
+import htt_jax
+bb = htt_jax.load_backbone({str(reference_run / 'backbone')!r})
+from htt_jax.model import embed
+out = np.asarray(jax.jit(lambda p, x: embed(bb.model, p, "gsmini", x))(bb.params, np.load({str(reference_run / 'x.npy')!r})))
+np.save({str(reference_run / 'emb.npy')!r}, out)
+banned = [m for m in sys.modules if m in ("optax", "grain", "htt_jax.train_step", "htt_jax.trainer",
+          "htt_jax.optimizer", "data_pipelines.pipeline", "htt_jax.checkpointing")]
+print("BANNED", banned)
+"""
+  proc = subprocess.run([sys.executable, "-c", child], cwd=pr.REPO, capture_output=True, text=True,
+                        env=dict(__import__("os").environ, PYTHONPATH=str(pr.REPO)), timeout=300)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "BANNED []" in proc.stdout, proc.stdout
+  np.testing.assert_array_equal(np.load(reference_run / "emb.npy"), expected)
+
+
+def test_unknown_config_key_fails_naming_it(tiny_dataset, tmp_path):
+  proc = pr.run(pr.tiny_args(tmp_path, tiny_dataset, "--config.not_a_key=3"), check=False)
+  assert proc.returncode != 0 and "not_a_key" in proc.stderr
+
+
+def test_data_root_that_is_not_a_store_fails_naming_it(tmp_path):
+  bogus = tmp_path / "not_a_store"
+  bogus.mkdir()
+  proc = pr.run(pr.tiny_args(tmp_path / "w", bogus), check=False)
+  assert proc.returncode != 0
+  assert f"config.data.root='{bogus}' is not an HPT store" in proc.stderr
+
+
+def test_checkpoint_of_another_model_shape_fails_naming_it(reference_run, tiny_dataset, tmp_path):
+  proc = pr.run(pr.tiny_args(tmp_path, tiny_dataset, f"--config.resume_from={reference_run}",
+                             "--config.model.dim=24"), check=False)
+  assert proc.returncode != 0
+  assert "config.resume_from" in proc.stderr and "another model shape" in proc.stderr
+  assert "checkpoint [3, 16] vs model [3, 8]" in proc.stderr  # names the parameters and both shapes
+
+
+def _free_port() -> int:
+  import socket
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def _two_processes(args, logdir, *, kill_after_checkpoint=None, timeout=300):
+  """Runs experiments.pretrain as 2 processes over loopback; returns their outputs."""
+  import os
+  port = _free_port()
+  env = dict(os.environ, PYTHONPATH=str(pr.REPO), JAX_PLATFORMS="cpu",
+             XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  cmd = [sys.executable, "-m", "experiments.pretrain"]
+  if kill_after_checkpoint is not None:
+    env["HTT_TEST_KILL_AFTER_CHECKPOINT"] = str(kill_after_checkpoint)
+    cmd = [sys.executable, "-c", pr._CHILD]
+  logs = [open(logdir / f"process{i}.log", "w+") for i in range(2)]  # files: pipes can fill and block
+  procs = [subprocess.Popen(cmd + [*args, "--coordinator", f"127.0.0.1:{port}", "--num_processes", "2",
+                                   "--process_id", str(i)], cwd=pr.REPO, env=env, text=True,
+                            stdout=logs[i], stderr=subprocess.STDOUT) for i in range(2)]
+  outs = []
+  for p, log in zip(procs, logs):
+    p.wait(timeout=timeout)
+    log.seek(0)
+    outs.append(log.read())
+    log.close()
+    expected = 0 if kill_after_checkpoint is None else -signal.SIGKILL
+    assert p.returncode == expected, outs[-1][-4000:]
+  return outs
+
+
+@pytest.mark.slow  # ~4 min here: two processes compile the sharded step on 2 cores (CI runs -m slow)
+def test_two_processes_on_loopback_train_checkpoint_and_resume(tiny_dataset, tmp_path):
+  args = pr.tiny_args(tmp_path, tiny_dataset, "--config.total_steps=6", "--config.checkpoint_every=2",
+                      "--config.log_every=1")
+  out = _two_processes(args, tmp_path, kill_after_checkpoint=4)  # both die right after step 4's save
+  assert "2 device(s), 2 process(es)" in out[0]
+  assert {p.name for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit()} == {"2", "4"}
+  out = _two_processes(args, tmp_path)
+  assert "resumed from this workdir's checkpoint at step 4" in out[0]
+  assert (tmp_path / "backbone" / "backbone.json").is_file()
+  losses = pr.losses(tmp_path)
+  assert sorted(losses) == list(range(1, 7)) and all(np.isfinite(v) for v in losses.values())
