@@ -36,17 +36,27 @@ def default_data_root(cfg) -> Path:
   return Path(cfg.data.cache_dir).expanduser() / f"hpt-sim-{cfg.data.preset}-seed{cfg.seed}"
 
 
+def _cached_generator(root: Path) -> str | None:
+  try:
+    return json.loads((root / "manifest.json").read_text())["provenance"]["generator"]
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
+
+
 def resolve_data_root(cfg) -> Path:
-  """config.data.root, or the simulated preset in the cache (generated first if missing)."""
+  """config.data.root, or the simulated preset in the cache, (re)generated first if it is
+  missing or was made by another simulator version."""
   if cfg.data.root:
     return Path(cfg.data.root).expanduser().resolve()
   root = default_data_root(cfg)
-  if not (root / "manifest.json").is_file():
-    if jax.process_index() == 0:
-      from data_pipelines import simulator  # only needed when the default data is missing
-      log(f"generating the simulated '{cfg.data.preset}' dataset into {root} (one time)")
+  if jax.process_index() == 0:
+    from data_pipelines import simulator  # only the default data needs the simulator
+    found = _cached_generator(root)
+    if found != simulator.SIM_VERSION:
+      why = "one time" if found is None else f"the cached copy is from {found}"
+      log(f"generating the simulated '{cfg.data.preset}' dataset into {root} ({why})")
       simulator.generate(root, preset=cfg.data.preset, seed=cfg.seed, progress=True, overwrite=True)
-    _barrier("data")
+  _barrier("data")
   return root
 
 
