@@ -32,12 +32,22 @@ from htt_jax.sensors import SensorSpec
 DEFAULT_BATCH = 64
 
 
-@functools.lru_cache(maxsize=64)
+def single_sensor_model(model: HTT, sensor: str) -> HTT:
+  """The model reduced to one sensor: what embedding `sensor` depends on. Jitted functions are
+  cached on it, so backbones with different sensor sets (and Scratch) share their compiles."""
+  return HTT(model.config, (model.spec(sensor),), ())
+
+
 def embedding_fn(model: HTT, sensor: str, pool: bool):
   """jit(params, x [B, *window]) -> [B, D] (pool) or [B, N, D]; one compile per batch size.
 
   `params` is {'encoders': {sensor: ...}, 'trunk': ...} (see `sensor_params`).
   """
+  return _embedding_fn(single_sensor_model(model, sensor), sensor, bool(pool))
+
+
+@functools.lru_cache(maxsize=64)
+def _embedding_fn(model: HTT, sensor: str, pool: bool):
 
   def fn(params, x):
     tokens = embed(model, params, sensor, x).astype(jnp.float32)

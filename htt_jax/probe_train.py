@@ -22,7 +22,7 @@ import numpy as np
 import optax
 
 from htt_jax import probe_metrics
-from htt_jax.encode import embed_preprocessed, sensor_params
+from htt_jax.encode import embed_preprocessed, sensor_params, single_sensor_model
 from htt_jax.model import HTT, embed
 from htt_jax.optimizer import decay_mask
 from htt_jax.probe_data import TaskData
@@ -225,7 +225,7 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
                           jnp.zeros((1, model.config.dim), jnp.float32))["params"]
   # Copies: the step donates its inputs, and the caller's backbone must stay as it was.
   params = jax.tree.map(jnp.array, {**sensor_params(backbone_params, sensor), "head": head_params})
-  step, tx = _finetune_step_fn(model, sensor, task, cfg)
+  step, tx = _finetune_step_fn(single_sensor_model(model, sensor), sensor, task, cfg)
   opt_state = tx.init(params)
   losses = []
   for k in range(cfg.steps):

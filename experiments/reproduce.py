@@ -1,0 +1,34 @@
+"""Reproduce the paper's tables on an HPT store: pretrain MAE and HTT, probe every method, sensor
+and task, evaluate the unseen sensor, check each claim.
+
+  python -m experiments.reproduce --data ~/.cache/htt_jax/hpt-sim-small-seed0 --out runs/reproduce_cpu --scale cpu
+  python -m experiments.reproduce --data DATA --out OUT --scale paper          # a GPU run
+
+Writes OUT/tables.md, OUT/claims.md, OUT/results.json (and OUT/pretrain, OUT/probes, OUT/backbones).
+Rerunning resumes: finished backbones and probes are kept. --mae_backbone/--htt_backbone reuse
+backbones pretrained elsewhere instead of pretraining.
+"""
+
+from absl import app, flags
+
+flags.DEFINE_string("data", None, "HPT store directory (e.g. the simulator's small preset)", required=True)
+flags.DEFINE_string("out", None, "output directory", required=True)
+flags.DEFINE_enum("scale", "cpu", ["cpu", "paper", "tiny"], "compute budget (tiny: a smoke test) (see htt_jax.reproduce.SCALES)")
+flags.DEFINE_list("sensors", ["xela", "tac02", "dtact9", "gsmini"], "sensors to probe")
+flags.DEFINE_list("tasks", ["classification", "force", "slip"], "tasks to probe")
+flags.DEFINE_string("mae_backbone", None, "use this MAE backbone instead of pretraining one")
+flags.DEFINE_string("htt_backbone", None, "use this HTT backbone instead of pretraining one")
+flags.DEFINE_bool("unseen", True, "evaluate the held-out sensor (zero-shot and adaptation)")
+
+
+def main(argv):
+  del argv
+  f = flags.FLAGS
+  from htt_jax import reproduce
+  given = {k: v for k, v in (("MAE", f.mae_backbone), ("HTT", f.htt_backbone)) if v}
+  reproduce.reproduce(f.data, f.out, f.scale, sensors=tuple(f.sensors), tasks=tuple(f.tasks),
+                      backbone_dirs=given, unseen=f.unseen)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,93 @@
+"""The reproduce tables and claim checks on hand-made results (no training)."""
+
+import numpy as np
+import pytest
+
+from htt_jax import reproduce_claims, reproduce_tables
+
+SENSORS = ("xela", "tac02", "dtact9", "gsmini")
+
+
+def _result(**metrics):
+  """A probe result with the given per-seed values per metric."""
+  n = len(next(iter(metrics.values())))
+  per_seed = [{"seed": i, **{k: v[i] for k, v in metrics.items()}} for i in range(n)]
+  per_seed[0]["support"] = [10, 2, 40]
+  summary = {k: {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)), "values": list(v)}
+             for k, v in metrics.items()}
+  return {"per_seed": per_seed, "summary": summary}
+
+
+def make_results(htt_xela_acc=(50.0, 52.0)):
+  """MAE and HTT beat Scratch everywhere; HTT > MAE on optical sensors; MAE > HTT on xela."""
+  r = {}
+  acc = {"Scratch": (30.0, 32.0), "MAE": (60.0, 61.0), "HTT": (64.0, 66.0)}
+  for s in SENSORS:
+    for m, a in acc.items():
+      if s == "xela" and m == "HTT":
+        a = htt_xela_acc
+      r[("finetune", m, s, "classification")] = _result(accuracy=a)
+      r[("linear", m, s, "classification")] = _result(accuracy=tuple(x - 10 for x in a))
+      force = {"Scratch": 1.2, "MAE": 0.8, "HTT": 0.7}[m]
+      r[("finetune", m, s, "force")] = _result(
+          mae_3d=(force, force + 0.01), mae_shear=(force / 2, force / 2), mae_normal=(2 * force, 2 * force))
+      f1 = {"Scratch": (0.0, 0.0, 90.0), "MAE": (40.0, 5.0, 90.0), "HTT": (45.0, 10.0, 92.0)}[m]
+      r[("finetune", m, s, "slip")] = _result(
+          macro_f1=(sum(f1) / 3, sum(f1) / 3 + 1), f1_static=(f1[0], f1[0]),
+          f1_incipient=(f1[1], f1[1]), f1_slide=(f1[2], f1[2]))
+  return r
+
+
+def _by_id(claims):
+  return {c["id"]: c for c in claims}
+
+
+def test_claims_hold_on_results_that_satisfy_them():
+  meta = {"unseen": None}
+  claims = _by_id(reproduce_claims.check_all(make_results(), SENSORS, meta))
+  for cid in ("T1.1", "T1.2", "T1.3", "T1.4", "T2.1", "T2.2", "T2.3", "T2.4", "T2.5", "A1.1", "A2.1",
+              "A2.2", "L.1"):
+    assert claims[cid]["holds"] is True, (cid, claims[cid]["evidence"])
+  assert claims["T1.2"]["robust"] is True  # HTT 65 vs MAE 60.5, stds ~1.4 and 0.7
+  assert "Q5.1" not in claims
+
+
+def test_claims_fail_or_are_not_run_when_the_results_say_so():
+  # HTT on xela worse than Scratch: T1.1 fails, T1.3 (MAE > HTT on xela) still holds.
+  results = make_results(htt_xela_acc=(20.0, 21.0))
+  claims = _by_id(reproduce_claims.check_all(results, SENSORS, {"unseen": None}))
+  assert claims["T1.1"]["holds"] is False
+  assert "Xela HTT vs Scratch: 20.50 vs 31.00 (-10.50)" in claims["T1.1"]["evidence"]
+  assert claims["T1.3"]["holds"] is True
+  del results[("finetune", "HTT", "gsmini", "slip")]
+  claims = _by_id(reproduce_claims.check_all(results, SENSORS, {"unseen": None}))
+  assert claims["T2.2"]["holds"] is None and claims["A2.2"]["holds"] is None
+  md = reproduce_claims.markdown(list(claims.values()))
+  assert "| T1.1 |" in md and "does not hold" in md and "not run" in md
+
+
+def test_tables_mark_best_and_average_overall_per_seed():
+  results = make_results()
+  table = reproduce_tables.method_by_sensor_table(results, "finetune", ["Scratch", "MAE", "HTT"],
+                                                  SENSORS, "classification", "accuracy")
+  rows = {line.split("|")[1].strip(): line for line in table.splitlines()[2:]}
+  # Overall per seed for HTT: seed 0 (50 + 64 * 3) / 4 = 60.5, seed 1 (52 + 66 * 3) / 4 = 62.5.
+  assert "**61.50 ± 1.41**" in rows["HTT"]
+  assert "<u>60.50 ± 0.71</u>" in rows["MAE"]  # second best overall is underlined
+  assert rows["Scratch"].count("**") == 0
+  force = reproduce_tables.full_table(results, "finetune", ["Scratch", "MAE", "HTT"], SENSORS, "force",
+                                      reproduce_tables.FORCE_ROWS)
+  assert "| Xela | 3D | 1.205 ± 0.007 | <u>0.805 ± 0.007</u> | **0.705 ± 0.007** |" in force
+  assert reproduce_tables.overall(results, "finetune", "HTT", SENSORS, "slip", "nonexistent") is None
+  # Ties share the mark; a column of equal values is not marked at all.
+  marks = reproduce_tables._rank_marks([(1.0, 0.0), (2.0, 0.0), (2.0, 0.1)], "accuracy")
+  assert marks == ["<u>1.00 ± 0.00</u>", "**2.00 ± 0.00**", "**2.00 ± 0.10**"]
+  assert reproduce_tables._rank_marks([(1.0, 0.0), (1.0, 0.0)], "mae_3d") == ["1.000 ± 0.000"] * 2
+  assert reproduce_tables.stat(results, "finetune", "HTT", "gelsight", "slip", "macro_f1") is None
+
+
+def test_comparison_direction_for_errors():
+  c = reproduce_claims.Comparison("x", (0.5, 0.01), (0.7, 0.02), "mae_3d")
+  assert c.wins and c.robust and c.margin == pytest.approx(0.2)
+  c = reproduce_claims.Comparison("x", (60.0, 5.0), (58.0, 1.0), "accuracy")
+  assert c.wins and not c.robust
