@@ -22,7 +22,7 @@ class MetricsWriter:
       return
     self._file.write(json.dumps({"step": int(step), **{k: float(v) for k, v in metrics.items()}}) + "\n")
     for k, v in metrics.items():
-      self._tb.add_scalar(k, float(v), int(step))
+      self._tb.add_scalar(k.replace("->", "_to_"), float(v), int(step))  # TB tags allow no ">"
 
   def flush(self) -> None:
     if self.enabled:
