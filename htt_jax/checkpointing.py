@@ -48,6 +48,12 @@ def checkpoint_dir(workdir) -> Path:
   return Path(workdir).expanduser().resolve() / "checkpoints"
 
 
+def checkpoints_of(source) -> Path:
+  """A run's checkpoint directory, given the run's workdir or the checkpoint directory itself."""
+  source = Path(source).expanduser().resolve()
+  return source / "checkpoints" if (source / "checkpoints").is_dir() else source
+
+
 class Checkpointer:
   """Saves and restores {state, data, meta} at a step."""
 
@@ -111,7 +117,7 @@ def restore_params(source, abstract_params, *, where: str):
   if backbone_lib.is_backbone(source):
     found = backbone_lib.load_backbone(source).params
   else:
-    directory = source / "checkpoints" if (source / "checkpoints").is_dir() else source
+    directory = checkpoints_of(source)
     manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
     step = manager.latest_step()
     if step is None:

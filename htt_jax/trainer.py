@@ -132,10 +132,9 @@ def restore_or_init(cfg, ckpt, abstract, init_fn, data_iter):
     state, step = checkpointing.restore_full(ckpt.directory, abstract, data_iter, where="workdir")
     return state, f"resumed from this workdir's checkpoint at step {step}"
   if cfg.resume_from:
-    src = Path(cfg.resume_from).expanduser().resolve()
-    directory = src / "checkpoints" if (src / "checkpoints").is_dir() else src
+    directory = checkpointing.checkpoints_of(cfg.resume_from)
     state, step = checkpointing.restore_full(directory, abstract, data_iter, where="config.resume_from")
-    return state, f"resumed from config.resume_from={src} at step {step}"
+    return state, f"resumed from config.resume_from={directory} at step {step}"
   state = init_fn(jax.random.key(cfg.seed))
   if cfg.init_from:
     found, groups = checkpointing.restore_params(cfg.init_from, abstract.params, where="config.init_from")
