@@ -1,7 +1,15 @@
-"""Checks a run config before anything is built; every error names the offending key."""
+"""Checks a run config before anything is built; every error names the offending key.
+
+The paper config (`experiments/configs/htt_paper.py`, from which every config derives) is the
+schema: a key it lacks is unknown (a typo would otherwise be ignored silently), a key it has
+must be present and of its type; then each value is checked for range and consistency.
+"""
 
 from __future__ import annotations
 
+import functools
+import importlib
+import math
 import numbers
 
 from htt_jax import sensors as sensor_registry
@@ -24,14 +32,89 @@ def _int(cfg, key: str, minimum: int):
   return int(value)
 
 
-def _float(cfg, key: str, low: float, high: float | None = None, *, low_open: bool = False):
+def _float(cfg, key: str, low: float, high: float | None = None, *, low_open: bool = False,
+           high_open: bool = False):
   value = _get(cfg, key)
   _require(isinstance(value, numbers.Real) and not isinstance(value, bool), key,
            f"must be a number, got {value!r} ({type(value).__name__})")
+  _require(math.isfinite(value), key, f"must be finite, got {value}")
   ok_low = value > low if low_open else value >= low
-  _require(ok_low and (high is None or value <= high), key,
-           f"must be in {'(' if low_open else '['}{low}, {high if high is not None else 'inf'}], got {value}")
+  ok_high = high is None or (value < high if high_open else value <= high)
+  _require(ok_low and ok_high, key,
+           f"must be in {'(' if low_open else '['}{low}, {high if high is not None else 'inf'}"
+           f"{')' if high_open or high is None else ']'}, got {value}")
   return float(value)
+
+
+def _kind(value) -> str:
+  if isinstance(value, bool):
+    return "bool"
+  if isinstance(value, numbers.Integral):
+    return "int"
+  if isinstance(value, numbers.Real):
+    return "float"
+  if isinstance(value, str):
+    return "str"
+  if isinstance(value, (tuple, list)):
+    return "sequence"
+  if hasattr(value, "items"):
+    return "group"
+  return type(value).__name__
+
+
+def _leaves(node, prefix: str = "") -> dict:
+  out = {}
+  for k, v in node.items():
+    if hasattr(v, "items"):
+      out.update(_leaves(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+@functools.lru_cache(maxsize=1)
+def _schema() -> dict | None:
+  """key -> value of the paper config, or None where the experiments package is absent."""
+  try:
+    return _leaves(importlib.import_module("experiments.configs.htt_paper").get_config())
+  except ImportError:
+    return None
+
+
+def _check_schema(cfg) -> None:
+  schema = _schema()
+  if schema is None:
+    return
+  have = _leaves(cfg)
+  for key in sorted(set(have) - set(schema)):
+    group = key.rpartition(".")[0]
+    known = sorted(k for k in schema if k.rpartition(".")[0] == group)
+    _require(False, key, f"unknown key (known keys{' under config.' + group if group else ''}: "
+             f"{', '.join(k.rpartition('.')[2] for k in known)})")
+  for key in sorted(set(schema) - set(have)):
+    _require(False, key, "missing")
+  # A float key takes an int (1 for 1.0); nothing else changes kind.
+  for key, want in schema.items():
+    expected, got = _kind(want), _kind(have[key])
+    _require(want is None or got == expected or (expected == "float" and got == "int"), key,
+             f"must be of type {expected} (as in htt_paper.py), got {have[key]!r} ({got})")
+
+
+def _check_mesh(cfg, num_devices: int) -> None:
+  from htt_jax.sharding import BATCH_AXES
+  mesh = _get(cfg, "mesh")
+  _require(isinstance(mesh, (tuple, list)) and
+           all(isinstance(a, (tuple, list)) and len(a) == 2 for a in mesh), "mesh",
+           f"must be ((axis name, size), ...), got {mesh!r}")
+  names, sizes = [a[0] for a in mesh], [a[1] for a in mesh]
+  _require(sorted(map(str, names)) == sorted(BATCH_AXES), "mesh",
+           f"must name the axes {BATCH_AXES} once each, got {names}")
+  _require(all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and (n == -1 or n >= 1)
+               for n in sizes) and sizes.count(-1) <= 1, "mesh",
+           f"axis sizes must be positive integers, one of them may be -1, got {sizes}")
+  known = math.prod(n for n in sizes if n != -1)
+  _require(num_devices % known == 0 and (-1 in sizes or known == num_devices), "mesh",
+           f"{tuple(map(tuple, mesh))} does not fit the {num_devices} device(s)")
 
 
 def _get(cfg, key: str):
@@ -45,7 +128,10 @@ def _get(cfg, key: str):
 
 def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   """Raises ConfigError naming the key for a wrong type, an impossible value or a bad shape."""
+  _check_schema(cfg)
   names = list(_get(cfg, "sensors"))
+  _require(len(names) > 0 and len(set(names)) == len(names), "sensors",
+           f"must name each sensor once, got {names}")
   for name in names:
     _require(name in sensor_registry.names(), "sensors",
              f"unknown sensor {name!r}; registered: {sensor_registry.names()}")
@@ -91,8 +177,9 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "optim.warmup_steps", 0)
   _float(cfg, "optim.clip_norm", 0.0, low_open=True)
   _float(cfg, "optim.weight_decay", 0.0)
-  _float(cfg, "optim.b1", 0.0, 1.0)
-  _float(cfg, "optim.b2", 0.0, 1.0)
+  # Adam's bias correction divides by 1 - b**t, which is 0 for b = 1.
+  _float(cfg, "optim.b1", 0.0, 1.0, high_open=True)
+  _float(cfg, "optim.b2", 0.0, 1.0, high_open=True)
   _float(cfg, "align_weight_max", 0.0)
   _int(cfg, "align_hold_steps", 0)
   _int(cfg, "align_ramp_steps", 0)
@@ -102,3 +189,9 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "figure_every", 0)
   _int(cfg, "data.worker_count", 0)
   _int(cfg, "data.prefetch", 0)
+  _check_mesh(cfg, num_devices)
+  if not _get(cfg, "data.root"):
+    from data_pipelines.simulator import PRESETS  # the default data is simulated from a preset
+    _require(_get(cfg, "data.preset") in PRESETS, "data.preset",
+             f"unknown preset {_get(cfg, 'data.preset')!r} (presets: {sorted(PRESETS)}); it names "
+             f"the simulated dataset used when config.data.root is empty")
