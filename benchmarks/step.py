@@ -16,7 +16,9 @@ analytic matmul FLOPs of the phase (`htt_jax.flops`), achieved GFLOP/s and MFU a
 matmul peak measured in the same process just before and after (`benchmarks.peak`; the larger
 of the two is the denominator, so load during one of them cannot inflate MFU); XLA's own
 cost_analysis FLOPs; memory (XLA's buffer assignment, device peak where the backend reports it,
-and the process's max RSS); the 1-minute load average before and after.
+and the process's max RSS); the 1-minute load average before and after. On a shared CPU the
+process CPU seconds per step (all threads) are reported too: other jobs inflate wall time far
+more than the CPU work a step needs, so A/B comparisons of code changes read cpu_s_per_step.
 """
 
 from __future__ import annotations
@@ -104,11 +106,13 @@ def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -
         state, metrics = run(state)
       jax.block_until_ready(state)
       times = []
+      cpu0 = time.process_time()
       for _ in range(steps):
         t0 = time.perf_counter()
         state, metrics = run(state)
         jax.block_until_ready((state, metrics))
         times.append(time.perf_counter() - t0)
+      cpu_s = (time.process_time() - cpu0) / steps
       t0 = time.perf_counter()
       for _ in range(steps):  # back to back, as the trainer dispatches
         state, metrics = run(state)
@@ -121,6 +125,7 @@ def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -
       med = statistics.median(times)
       out["phases"][phase] = {
           "step_s_median": med, "step_s_min": min(times), "step_s_max": max(times),
+          "cpu_s_per_step": cpu_s,
           "step_s_pipelined": pipelined, "samples_per_s": cfg.batch_size / med,
           "samples_per_s_pipelined": cfg.batch_size / pipelined,
           "analytic_flops": f, "achieved_gflops": f / med / 1e9, "alpha": alpha,

@@ -97,6 +97,12 @@ def module(op_name: str) -> str:
   return "loss+masking+other"
 
 
+def primitive(info: dict) -> str:
+  """The JAX primitive an op came from (last op_name component), e.g. dot_general, erfc."""
+  name = info["op_name"].rsplit("/", 1)[-1]
+  return re.sub(r"\(.*", "", name) or info["opcode"]
+
+
 def direction(op_name: str) -> str:
   return "backward" if "transpose(" in op_name else "forward"
 
@@ -159,7 +165,8 @@ def profile(cfg, *, phase: str = "align", steps: int = 3, top: int = 25) -> dict
       continue
     per_op[name] += sec / steps
   busy = sum(per_op.values())
-  groups = {g: collections.defaultdict(float) for g in ("category", "module", "direction", "module_direction")}
+  groups = {g: collections.defaultdict(float)
+            for g in ("category", "module", "direction", "module_direction", "primitive")}
   for name, sec in per_op.items():
     info = instrs[name]
     cat, mod, dirn = category(info), module(info["op_name"]), direction(info["op_name"])
@@ -167,6 +174,7 @@ def profile(cfg, *, phase: str = "align", steps: int = 3, top: int = 25) -> dict
     groups["module"][mod] += sec
     groups["direction"][dirn] += sec
     groups["module_direction"][f"{mod}/{dirn}"] += sec
+    groups["primitive"][primitive(info)] += sec
   ops = sorted(per_op.items(), key=lambda kv: -kv[1])[:top]
   return {
       "phase": phase, "batch_size": cfg.batch_size, "steps": steps,
@@ -185,8 +193,9 @@ def _lines(r: dict) -> list[str]:
   out = [f"phase {r['phase']} | batch {r['batch_size']} | wall {r['wall_s_per_step'] * 1e3:.0f} ms/step | "
          f"busy {r['busy_s_per_step'] * 1e3:.0f} ms | {r['thunks_per_step']:.0f} thunks/step | "
          f"load {r['load_avg_1min']}"]
-  for g in ("category", "module", "direction"):
-    out.append(f"by {g}: " + ", ".join(f"{k} {v['frac'] * 100:.1f}%" for k, v in r[f"by_{g}"].items()))
+  for g in ("category", "module", "direction", "primitive"):
+    items = list(r[f"by_{g}"].items())[:12]
+    out.append(f"by {g}: " + ", ".join(f"{k} {v['frac'] * 100:.1f}%" for k, v in items))
   for o in r["top_ops"]:
     out.append(f"  {o['s'] * 1e3:7.2f} ms {o['frac'] * 100:5.1f}% {o['category']:16s} {o['shape'][:40]:40s} "
                f"{o['op_name'][-70:]}")

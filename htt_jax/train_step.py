@@ -107,11 +107,23 @@ def _mean(d):
   return sum(d.values()) / len(d)
 
 
+# Parameter groups the alignment loss reaches: the encoders' outputs are under stop_gradient and
+# the decoders are not on its path, so its gradient w.r.t. every other group is exactly zero
+# (tests/test_step_semantics.py proves it) and is never formed.
+ALIGN_GRAD_GROUPS = ("trunk", "predictors")
+
+
 def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Callable:
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
   config: the run's ConfigDict (total_steps, optim, align_weight_max, align_hold_steps,
   align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+
+  The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
+  the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
+  through the cond instead would make the alpha_t = 0 branch materialise zero residuals for the
+  whole alignment branch (measured on the CPU default at batch 32: the alpha_t = 0 step took
+  357 ms of CPU instead of 268 ms).
   """
   lr_schedule = schedules.learning_rate(config.optim, config.total_steps)
   pair_names = [predictor_name(s, t) for s, t in model.ordered_pairs()]
@@ -124,21 +136,33 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
                                    hold_steps=config.align_hold_steps,
                                    ramp_steps=config.align_ramp_steps)
 
-    def align_branch(params):
-      return align_losses(model, params, x_by_sensor, align_rng,
-                          target_from_full_pass=config.align_target_from_full_pass)
-
-    def loss_fn(params):
+    def mae_fn(params):
       mae = mae_losses(model, params, x_by_sensor, mae_rng)
-      if config.skip_align_when_off:
-        zeros = lambda _: {k: jnp.zeros((), jnp.float32) for k in pair_names}
-        align = jax.lax.cond(alpha > 0, align_branch, zeros, params)
-      else:
-        align = align_branch(params)
-      l_mae, l_align = _mean(mae), _mean(align)
-      return l_mae + alpha * l_align, (mae, align, l_mae, l_align)
+      return _mean(mae), mae
 
-    (loss, (mae, align, l_mae, l_align)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (l_mae, mae), grads = jax.value_and_grad(mae_fn, has_aux=True)(state.params)
+    reached = {k: state.params[k] for k in ALIGN_GRAD_GROUPS}
+    frozen = {k: v for k, v in state.params.items() if k not in ALIGN_GRAD_GROUPS}
+
+    def align_branch(reached):
+      def weighted(reached):
+        align = align_losses(model, {**frozen, **reached}, x_by_sensor, align_rng,
+                             target_from_full_pass=config.align_target_from_full_pass)
+        return alpha * _mean(align), (_mean(align), align)
+
+      (_, (l_align, align)), g = jax.value_and_grad(weighted, has_aux=True)(reached)
+      return l_align, align, g
+
+    def align_off(reached):
+      zero = jnp.zeros((), jnp.float32)
+      return zero, {k: zero for k in pair_names}, jax.tree.map(jnp.zeros_like, reached)
+
+    if config.skip_align_when_off:
+      l_align, align, g_align = jax.lax.cond(alpha > 0, align_branch, align_off, reached)
+    else:
+      l_align, align, g_align = align_branch(reached)
+    grads = dict(grads, **{k: jax.tree.map(jnp.add, grads[k], g_align[k]) for k in ALIGN_GRAD_GROUPS})
+    loss = l_mae + alpha * l_align
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     # While alpha = 0 the predictors are frozen: no gradient, and no weight decay either.
     updates["predictors"] = jax.tree.map(lambda u: jnp.where(alpha > 0, u, 0), updates["predictors"])
