@@ -721,8 +721,8 @@ class HPTDataset:
       try:
         out[n] = fut.result()
       except ValueError as e:
-        raise StoreError(f"{path}: cannot read rows [{first}, {first + fpw}) (shard file "
-                         f"{zarr_arrays.chunk_file(path, store, first)}): {e}") from None
+        raise StoreError(f"{path}: cannot read rows [{first}, {first + fpw}) "
+                         f"({zarr_arrays.chunk_files_text(path, store, first, first + fpw)}): {e}") from None
     return out
 
   def reference_keys(self, sensor: str, window_ids: Sequence[int]) -> list[tuple[int, int]]:

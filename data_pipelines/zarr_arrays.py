@@ -127,13 +127,27 @@ def chunk_file(path: str, store: ts.TensorStore, row: int) -> str:
   return os.path.join(path, "c", str(row // shard_rows), *["0"] * (store.rank - 1))
 
 
+def chunk_files_text(path: str, store: ts.TensorStore, start: int, stop: int) -> str:
+  """'shard file F' or 'shard files F, G' holding rows [start, stop) (for error messages).
+
+  A read spanning two shard files may fail in either, so both are named.
+  """
+  shard_rows = store.chunk_layout.write_chunk.shape[0]
+  first, last = start // shard_rows, (max(stop, start + 1) - 1) // shard_rows
+  if first == last:
+    return f"shard file {chunk_file(path, store, start)}"
+  between = ", " if last == first + 1 else " .. "
+  return (f"shard files {chunk_file(path, store, first * shard_rows)}{between}"
+          f"{chunk_file(path, store, last * shard_rows)}")
+
+
 def read_rows(path: str, store: ts.TensorStore, start: int, stop: int) -> np.ndarray:
-  """Rows [start, stop) as numpy; errors name the array, the rows and the shard file."""
+  """Rows [start, stop) as numpy; errors name the array, the rows and the shard file(s)."""
   try:
     return store[start:stop].read().result()
   except ValueError as e:
-    raise StoreError(f"{path}: cannot read rows [{start}, {stop}) (shard file "
-                     f"{chunk_file(path, store, start)}): {e}") from None
+    raise StoreError(f"{path}: cannot read rows [{start}, {stop}) "
+                     f"({chunk_files_text(path, store, start, stop)}): {e}") from None
 
 
 def read_all(path: str, **expect) -> np.ndarray:

@@ -92,7 +92,7 @@ def test_random_chunk_damage_is_reported_never_silent(pristine, tmp_path, fault)
     try:
       got = _read_everything(root)
     except StoreError as e:
-      assert str(array) in str(e), (what, str(e))
+      assert str(array) in str(e) and str(victim) in str(e), (what, str(e))
       caught_on_read += 1
     else:  # the damage is in data the loader does not read: what it read must be untouched
       assert sorted(got) == sorted(expected)
