@@ -47,6 +47,10 @@ class ProbeConfig:
       weighted by inverse class frequency of the training fold) or "sampling" (batches drawn
       with probability inverse to the class frequency, so classes appear equally often).
     eval_batch: windows per forward pass when embedding.
+    head: finetune only: "mlp" (Dense-GELU-Dense, zero-initialised output) or "lp" (LP-FT,
+      Kumar et al. 2022: a linear head initialised with the linear probe of the same seed, so
+      finetuning starts from the probe's solution; useful when few finetuning steps are
+      affordable).
   """
 
   mode: str = "finetune"
@@ -58,12 +62,15 @@ class ProbeConfig:
   clip_norm: float = 1.0
   class_balance: str = "none"
   eval_batch: int = 64
+  head: str = "mlp"
 
   def __post_init__(self):
     if self.mode not in ("linear", "finetune"):
       raise ValueError(f"probe mode must be 'linear' or 'finetune', got {self.mode!r}")
     if self.class_balance not in BALANCE:
       raise ValueError(f"class_balance must be one of {BALANCE}, got {self.class_balance!r}")
+    if self.head not in ("mlp", "lp"):
+      raise ValueError(f"probe head must be 'mlp' or 'lp', got {self.head!r}")
     if self.steps < 1 or self.batch_size < 1:
       raise ValueError(f"probe steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
 
@@ -184,18 +191,26 @@ def train_linear(data: TaskData, feats_train: np.ndarray, feats_test: np.ndarray
   out = LinearHead(task.out_dim).apply({"params": params}, jnp.asarray(fte))
   y_pred = targets.decode(task, out)
   losses = np.asarray(losses)
+  # The same head on raw (unstandardised) features: W / sd, b - (mu / sd) W (LP-FT's start).
+  w, b = np.asarray(params["linear"]["kernel"]), np.asarray(params["linear"]["bias"])
+  raw_head = {"linear": {"kernel": (w / sd[:, None]).astype(np.float32),
+                         "bias": (b - (mu / sd) @ w).astype(np.float32)}}
   return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred,
           "train_loss_first": float(losses[: max(1, len(losses) // 20)].mean()),
           "train_loss_last": float(losses[-max(1, len(losses) // 20):].mean()),
-          "seconds": time.perf_counter() - t0}
+          "seconds": time.perf_counter() - t0, "head": raw_head}
 
 
 # --- finetuning -------------------------------------------------------------------------------
 
 
+def _head(task: Task, cfg: ProbeConfig):
+  return LinearHead(task.out_dim) if cfg.head == "lp" else MLPHead(task.out_dim)
+
+
 @functools.lru_cache(maxsize=32)
 def _finetune_step_fn(model: HTT, sensor: str, task: Task, cfg: ProbeConfig):
-  head, tx = MLPHead(task.out_dim), _optimizer(cfg)
+  head, tx = _head(task, cfg), _optimizer(cfg)
 
   def loss_fn(params, x, y, weights_K):
     pooled = embed(model, params, sensor, x).astype(jnp.float32).mean(axis=1)
@@ -210,9 +225,10 @@ def _finetune_step_fn(model: HTT, sensor: str, task: Task, cfg: ProbeConfig):
 
 
 def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig, seed: int,
-             log=None) -> dict:
-  """Trains E_i + T + MLP head from `backbone_params` ({'encoders', 'trunk'}; copied, not changed).
+             log=None, head_params=None) -> dict:
+  """Trains E_i + T + head from `backbone_params` ({'encoders', 'trunk'}; copied, not changed).
 
+  head_params: the initial head (cfg.head == "lp": the linear probe's `head`); default fresh.
   Returns metrics on the test fold, predictions, the loss curve and the trained parameters.
   """
   task, sensor = data.task, data.sensor
@@ -220,9 +236,12 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
   targets = Targets.of(task, data.train.y)
   weights = jnp.asarray(class_weights(task, targets.y_train, cfg.class_balance))
   idx = batch_indices(task, targets.y_train, cfg, seed)
-  head = MLPHead(task.out_dim)
-  head_params = head.init(jax.random.fold_in(jax.random.key(seed), 7),
-                          jnp.zeros((1, model.config.dim), jnp.float32))["params"]
+  head = _head(task, cfg)
+  if head_params is None:
+    if cfg.head == "lp":
+      raise ValueError("finetune with head='lp' needs the linear probe's head_params (LP-FT)")
+    head_params = head.init(jax.random.fold_in(jax.random.key(seed), 7),
+                            jnp.zeros((1, model.config.dim), jnp.float32))["params"]
   # Copies: the step donates its inputs, and the caller's backbone must stay as it was.
   params = jax.tree.map(jnp.array, {**sensor_params(backbone_params, sensor), "head": head_params})
   step, tx = _finetune_step_fn(single_sensor_model(model, sensor), sensor, task, cfg)

@@ -27,7 +27,7 @@ from htt_jax import probe_metrics, probe_report
 from htt_jax.backbone import Backbone, load_backbone
 from htt_jax.model import HTT, ModelConfig
 from htt_jax.probe_data import TaskData, load_task
-from htt_jax.probe_train import ProbeConfig, finetune, pooled_features, train_linear
+from htt_jax.probe_train import ProbeConfig, default_config, finetune, pooled_features, train_linear
 
 SCRATCH = "scratch"
 
@@ -76,21 +76,30 @@ def scratch_method(config: ModelConfig, spec, name: str = "Scratch") -> Method:
   return Method(name, model, lambda seed: scratch_params(model, seed), None, SCRATCH, fixed=False)
 
 
-def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print) -> tuple[dict, list]:
-  """Runs `method` on `data` for every seed; returns (result dict, per-seed predictions)."""
+def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
+          lp_config: ProbeConfig | None = None) -> tuple[dict, list]:
+  """Runs `method` on `data` for every seed; returns (result dict, per-seed predictions).
+
+  lp_config: the linear probe that initialises an LP-FT head (cfg.head == "lp"); default
+  `default_config("linear")` with cfg's class balance.
+  """
   task, sensor = data.task, data.sensor
   per_seed, preds = [], []
   t0 = time.perf_counter()
   feats = None
+  if cfg.mode == "finetune" and cfg.head == "lp" and lp_config is None:
+    lp_config = default_config("linear", class_balance=cfg.class_balance)
   for seed in seeds:
     params = method.params_for_seed(seed)
-    if cfg.mode == "linear":
+    if cfg.mode == "linear" or cfg.head == "lp":
       if feats is None or not method.fixed:
         feats = (pooled_features(method.model, params, sensor, data.train.x, cfg.eval_batch),
                  pooled_features(method.model, params, sensor, data.test.x, cfg.eval_batch))
+    if cfg.mode == "linear":
       run = train_linear(data, feats[0], feats[1], cfg, seed)
     else:
-      run = finetune(method.model, params, data, cfg, seed, log=None)
+      head = train_linear(data, feats[0], feats[1], lp_config, seed)["head"] if cfg.head == "lp" else None
+      run = finetune(method.model, params, data, cfg, seed, log=None, head_params=head)
     m = run["metrics"]
     preds.append(run["y_pred"])
     per_seed.append({"seed": seed, **m, "train_loss_first": run["train_loss_first"],

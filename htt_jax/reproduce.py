@@ -72,16 +72,19 @@ class Scale:
 # steps of htt_cpu (~2 x 8 min); finetuning is the expensive part: an optical step of 16 windows
 # (32 tokens each) is ~0.3 s, a taxel step ~0.04 s. So finetuning gets 2 seeds x 80 steps x 16
 # windows for optical sensors (~0.85 epoch of the classification train fold, ~2.3 of force/slip)
-# and 2 x 200 x 16 for taxel ones; the linear probes on cached features are cheap and get 3 seeds.
-# The unseen sensor is finetuned on classification only (linear probes on all three tasks).
+# and 2 x 200 x 16 for taxel ones. So few steps cannot train an MLP head from zero, so the CPU
+# scale finetunes LP-FT style: the head is the seed's linear probe (on the backbone's features,
+# random ones for Scratch), then E_i + T + head train jointly. The linear probes on cached
+# features are cheap and get 3 seeds. The unseen sensor is finetuned on classification only
+# (linear probes on all three tasks).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
         finetune_seeds=2, linear_seeds=3,
-        finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=5e-4, warmup_steps=20,
-                             weight_decay=0.05, clip_norm=1.0),
-        finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=5e-4,
-                                     warmup_steps=8, weight_decay=0.05, clip_norm=1.0),
+        finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
+                             weight_decay=0.05, clip_norm=1.0, head="lp"),
+        finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=1e-4,
+                                     warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp"),
         unseen_finetune_tasks=("classification",),
         adapt=AdaptConfig(steps=300, batch_size=32, lr=5e-4, warmup_steps=30),
         unseen_episodes_per_object=None),
@@ -90,7 +93,8 @@ SCALES = {
         name="tiny", unseen_finetune_tasks=("classification",), pretrain_config="experiments/configs/htt_tiny.py",
         pretrain_overrides=(("total_steps", 10), ("checkpoint_every", 10), ("log_every", 5)),
         finetune_seeds=2, linear_seeds=2,
-        finetune=ProbeConfig(mode="finetune", steps=5, batch_size=8, lr=1e-3, warmup_steps=1),
+        finetune=ProbeConfig(mode="finetune", steps=5, batch_size=8, lr=1e-3, warmup_steps=1,
+                             head="lp"),
         linear=ProbeConfig(mode="linear", steps=20, batch_size=64, lr=3e-3, warmup_steps=2,
                            weight_decay=1e-4, clip_norm=0.0),
         adapt=AdaptConfig(steps=5, batch_size=8, warmup_steps=1, log_every=5),
@@ -152,8 +156,11 @@ def pretrain(scale: Scale, data_dir, out: Path, log, clock: Clock) -> dict[str, 
       log(f"== pretraining {name} ({scale.pretrain_config}, {cfg.total_steps} steps, "
           f"align_weight_max={cfg.align_weight_max}) into {workdir}")
       t = time.perf_counter()
-      trainer.train(cfg, workdir)
+      summary = trainer.train(cfg, workdir)
       clock.phase(f"pretrain {name}", time.perf_counter() - t)
+      if not is_backbone(path):  # stopped early (Ctrl-C / SIGTERM): the checkpoint resumes it
+        raise SystemExit(f"pretraining {name} stopped at step {summary.get('end_step')}; run the "
+                         f"same command again to resume")
     else:
       log(f"== {name} backbone found at {path}: not pretraining again")
     paths[name] = path
@@ -180,13 +187,18 @@ class ProbeRunner:
     from htt_jax import probes
     path = _result_path(self.out, mode, method.name, sensor, task)
     self.done += 1
-    if path.is_file():
-      result = json.loads(path.read_text())
-    else:
+    cfg = self.scale.probe_config(mode, method.model.spec(sensor).is_optical)
+    result = json.loads(path.read_text()) if path.is_file() else None
+    if result is not None and (result["config"] != dataclasses.asdict(cfg)
+                               or result["seeds"] != self.seeds(mode)):
+      self.log(f"  {path}: made with another probe configuration; running it again")
+      result = None
+    if result is None:
       data = get_data()
       t = time.perf_counter()
-      cfg = self.scale.probe_config(mode, method.model.spec(sensor).is_optical)
-      result, preds = probes.probe(method, data, cfg, self.seeds(mode), log=self.log)
+      result, preds = probes.probe(method, data, cfg, self.seeds(mode), log=self.log,
+                                   lp_config=dataclasses.replace(self.scale.linear,
+                                                                 class_balance=cfg.class_balance))
       probes.write_result(path.parent, result, data, preds)
       dt = time.perf_counter() - t
       self.clock.phase(f"probes {mode}", dt)

@@ -123,6 +123,12 @@ def _slip_support(results, sensors) -> str:
   return ", ".join(out)
 
 
+def _head_text(head: str) -> str:
+  if head == "lp":
+    return "linear, initialised with the seed's linear probe (LP-FT)"
+  return "MLP, zero-initialised output"
+
+
 def all_tables(results, sensors, meta) -> str:
   """The whole tables.md."""
   scale = meta["scale"]
@@ -135,9 +141,10 @@ def all_tables(results, sensors, meta) -> str:
       f"# HTT tables reproduced on simulated data (scale `{scale['name']}`)",
       "",
       f"Data: `{meta['data']}`. Backbones: {', '.join(f'{k} `{v}`' for k, v in meta['backbones'].items())}.",
-      f"Finetune (the paper's protocol: E_i + T + MLP head): {scale['finetune_seeds']} seeds x "
-      f"{ft['steps']} steps x {ft['batch_size']} windows for taxel sensors, {fto['steps']} x "
-      f"{fto['batch_size']} for optical ones, lr {ft['lr']:g}. Linear probe (frozen "
+      f"Finetune (the paper's protocol: E_i + T + head trained jointly; head "
+      f"{_head_text(ft['head'])}): {scale['finetune_seeds']} seeds x {ft['steps']} steps x "
+      f"{ft['batch_size']} windows at lr {ft['lr']:g} for taxel sensors, {fto['steps']} x "
+      f"{fto['batch_size']} at lr {fto['lr']:g} for optical ones. Linear probe (frozen "
       f"backbone, standardised mean-pooled tokens): {scale['linear_seeds']} seeds x {lin['steps']} "
       f"steps x {lin['batch_size']}. Scratch = the same E_i + T architecture randomly initialised per "
       f"seed and trained with the head. Mean ± std over seeds (std with ddof = 1); Overall = mean "

@@ -73,3 +73,20 @@ def test_finetuning_learns_a_learnable_task(tiny_dataset):
   run = finetune(method.model, method.params_for_seed(0), data, FINETUNE, seed=0)
   assert run["train_loss_last"] < 0.5 * run["train_loss_first"]
   assert run["metrics"]["accuracy"] >= 90.0
+
+
+def test_linear_probe_head_folds_the_standardisation_for_lp_ft():
+  """LP-FT starts from the probe: its raw-feature head must predict what the probe predicts."""
+  from htt_jax.probe_heads import LinearHead
+  from htt_jax.probe_train import train_linear
+  rng = np.random.default_rng(1)
+  feats = rng.normal(3.0, 2.0, size=(96, 8)).astype(np.float32)
+  y = (feats[:, 0] > 3.0).astype(np.int32)
+  data = TaskData(sensor="xela", task=Task("classification", 3),
+                  train=Fold(np.zeros((64, 1)), y[:64], np.arange(64)),
+                  test=Fold(np.zeros((32, 1)), y[64:], np.arange(32)), class_names=("a", "b", "c"),
+                  data_dir="synthetic", norm_stats=(np.zeros(1), np.ones(1)))
+  run = train_linear(data, feats[:64], feats[64:], default_config("linear", steps=200, lr=3e-2), seed=0)
+  logits = np.asarray(LinearHead(3).apply({"params": run["head"]}, feats[64:]))
+  np.testing.assert_array_equal(logits.argmax(-1), run["y_pred"])
+  assert run["metrics"]["accuracy"] > 80.0
