@@ -8,6 +8,10 @@ Multi-process (one process per host, or several on one machine over loopback):
   python -m experiments.pretrain ... --coordinator 127.0.0.1:1234 --num_processes 2 --process_id 0
 """
 
+import os
+import sys
+import traceback
+
 from absl import app, flags
 from ml_collections import config_flags
 
@@ -30,7 +34,20 @@ def main(argv):
                                process_id=f.process_id,
                                heartbeat_timeout_seconds=f.heartbeat_timeout_s)
   from htt_jax import trainer
-  trainer.train(f.config, f.workdir)
+  if f.num_processes == 1:
+    trainer.train(f.config, f.workdir)
+    return
+  try:
+    trainer.train(f.config, f.workdir)
+  except Exception as e:  # pylint: disable=broad-except
+    # A dead peer surfaces here as a failed collective. Exit at once: jax.distributed's shutdown
+    # barrier would otherwise wait for the dead process until the heartbeat timeout and abort.
+    traceback.print_exc()
+    print(f"process {f.process_id} of {f.num_processes}: training stopped ({type(e).__name__}: "
+          f"{str(e).splitlines()[0] if str(e) else ''}). If another process died, see its log; "
+          f"restart all {f.num_processes} processes and the run resumes from its last complete "
+          f"checkpoint.", file=sys.stderr, flush=True)
+    os._exit(1)
 
 
 if __name__ == "__main__":
