@@ -11,13 +11,16 @@ import pytest
 from tests import pretrain_runner as pr
 
 K = 3  # checkpoint step; runs are 2K steps
+# One setting for every run of the reference program: identical programs hit the compile cache.
+# Batch 8 = 4 samples per pair, so the same run also fits a 4-device mesh.
+RUN = (f"--config.total_steps={2 * K}", "--config.log_every=1", f"--config.checkpoint_every={K}",
+       "--config.batch_size=8")
 
 
 @pytest.fixture(scope="module")
 def reference_run(tiny_dataset, tmp_path_factory):
   workdir = tmp_path_factory.mktemp("ref")
-  pr.run(pr.tiny_args(workdir, tiny_dataset, f"--config.total_steps={2 * K}", "--config.log_every=1",
-                      f"--config.checkpoint_every={K}"))
+  pr.run(pr.tiny_args(workdir, tiny_dataset, *RUN))
   return workdir
 
 
@@ -32,8 +35,7 @@ def test_uninterrupted_run_writes_everything(reference_run):
 
 
 def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, tiny_dataset, tmp_path):
-  args = pr.tiny_args(tmp_path, tiny_dataset, f"--config.total_steps={2 * K}", "--config.log_every=1",
-                      f"--config.checkpoint_every={K}")
+  args = pr.tiny_args(tmp_path, tiny_dataset, *RUN)
   killed = pr.run(args, kill_after_checkpoint=K, check=False)
   assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
   assert max(pr.losses(tmp_path)) >= K
@@ -44,40 +46,48 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, ti
     assert got[step] == ref[step], (step, got[step], ref[step])  # bitwise on CPU
 
 
-def test_fsdp_mesh_on_4_devices_matches_one_device(tiny_dataset, tmp_path):
-  common = ("--config.total_steps=3", "--config.log_every=1", "--config.batch_size=8",
-            "--config.export_backbone=False")
-  one = tmp_path / "one"
-  four = tmp_path / "four"
-  pr.run(pr.tiny_args(one, tiny_dataset, *common))
-  out = pr.run(pr.tiny_args(four, tiny_dataset, *common, "--config.mesh=(('data', 2), ('fsdp', 2))"),
-               devices=4)
+def test_fsdp_mesh_on_4_devices_matches_one_device(reference_run, tiny_dataset, tmp_path):
+  out = pr.run(pr.tiny_args(tmp_path, tiny_dataset, *RUN, "--config.export_backbone=False",
+                            "--config.mesh=(('data', 2), ('fsdp', 2))"), devices=4)
   assert "mesh {'data': 2, 'fsdp': 2}; 4 device(s)" in out.stdout
-  a, b = pr.losses(one), pr.losses(four)
-  assert sorted(a) == sorted(b) == [1, 2, 3]
-  np.testing.assert_allclose([b[s] for s in a], [a[s] for s in a], rtol=2e-5)
+  one, four = pr.losses(reference_run), pr.losses(tmp_path)
+  assert sorted(one) == sorted(four) == list(range(1, 2 * K + 1))
+  np.testing.assert_allclose([four[s] for s in one], [one[s] for s in one], rtol=2e-5)
 
 
 def test_backbone_loads_without_training_code_and_reproduces_embeddings(reference_run, tiny_dataset):
+  import os
+
   import jax
+  import ml_collections
   from data_pipelines import pipeline
+  from htt_jax import backbone as backbone_lib
   from htt_jax import checkpointing, model as model_lib
   from htt_jax.trainer import build
-  import ml_collections
 
   cfg = ml_collections.ConfigDict(json.loads((reference_run / "config.json").read_text()))
   cfg.pairs = tuple(tuple(p) for p in cfg.pairs)
   cfg.mesh = tuple(tuple(a) for a in cfg.mesh)
   model, _, _, abstract, _, _ = build(cfg)
   params, _ = checkpointing.restore_params(reference_run, abstract.params, where="test")
+  exported = backbone_lib.load_backbone(reference_run / "backbone").params
+  for a, b in zip(jax.tree.leaves(exported), jax.tree.leaves({k: params[k] for k in exported})):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # the training-time parameters
+
   batch = next(iter(pipeline.task_dataset(tiny_dataset, split="classification", fold=None, sensor="gsmini",
                                           batch_size=2, image_size=cfg.model.image_size, seed=0,
                                           shuffle=False, repeat=False)))
-  x = batch["x"]
-  expected = np.asarray(jax.jit(lambda p, x: model_lib.embed(model, p, "gsmini", x))(params, x))
-  np.save(reference_run / "x.npy", x)
+  np.save(reference_run / "x.npy", batch["x"])
+  # Fresh compiles on both sides: a persistent-cache entry written by a process with other XLA
+  # settings may round differently in the last bit.
+  jax.config.update("jax_enable_compilation_cache", False)
+  try:
+    expected = np.asarray(jax.jit(lambda p, x: model_lib.embed(model, p, "gsmini", x))(params, batch["x"]))
+  finally:
+    jax.config.update("jax_enable_compilation_cache", True)
   child = f"""
 import sys, numpy as np, jax
+jax.config.update("jax_enable_compilation_cache", False)
 import htt_jax
 bb = htt_jax.load_backbone({str(reference_run / 'backbone')!r})
 from htt_jax.model import embed
@@ -88,7 +98,7 @@ banned = [m for m in sys.modules if m in ("optax", "grain", "htt_jax.train_step"
 print("BANNED", banned)
 """
   proc = subprocess.run([sys.executable, "-c", child], cwd=pr.REPO, capture_output=True, text=True,
-                        env=dict(__import__("os").environ, PYTHONPATH=str(pr.REPO)), timeout=300)
+                        env=dict(os.environ, PYTHONPATH=str(pr.REPO)), timeout=300)
   assert proc.returncode == 0, proc.stderr[-3000:]
   assert "BANNED []" in proc.stdout, proc.stdout
   np.testing.assert_array_equal(np.load(reference_run / "emb.npy"), expected)
