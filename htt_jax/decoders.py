@@ -9,7 +9,6 @@ import jax.numpy as jnp
 
 from htt_jax import blocks
 from htt_jax import positions
-from htt_jax import tokenizers
 from htt_jax.sensors import SensorSpec
 
 
@@ -30,8 +29,7 @@ class Decoder(nn.Module):
 
   @nn.compact
   def __call__(self, z_BxKxD, keep_ids_BxK, mask_ids_BxM):
-    grid = tokenizers.token_grid(self.spec, self.image_size)
-    pos_NxD = jnp.asarray(positions.sincos_grid(self.dim, grid))
+    pos_NxD = jnp.asarray(positions.for_sensor(self.spec, self.image_size, self.dim))
     b, k, _ = z_BxKxD.shape
     m = mask_ids_BxM.shape[1]
     mask_token = self.param("mask_token", nn.initializers.normal(0.02), (self.dim,))

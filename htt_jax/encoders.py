@@ -9,7 +9,6 @@ import jax.numpy as jnp
 
 from htt_jax import blocks
 from htt_jax import positions
-from htt_jax import tokenizers
 from htt_jax.sensors import SensorSpec
 
 
@@ -30,8 +29,7 @@ class Encoder(nn.Module):
 
   @nn.compact
   def __call__(self, patches_BxKxP, ids_BxK):
-    grid = tokenizers.token_grid(self.spec, self.image_size)
-    pos_NxD = jnp.asarray(positions.sincos_grid(self.dim, grid))
+    pos_NxD = jnp.asarray(positions.for_sensor(self.spec, self.image_size, self.dim))
     x = blocks.dense(self.dim, self.dtype_mm, "patch_embed")(patches_BxKxP)
     x = x + pos_NxD[ids_BxK]
     for i in range(self.depth):

@@ -34,6 +34,13 @@ def reconstruct(model: HTT, params, sensor: str, x, rng):
   return x, tokenizers.unpatchify(spec, masked, shape), tokenizers.unpatchify(spec, recon, shape)
 
 
+def _pyplot():
+  import matplotlib
+  matplotlib.use("Agg")  # files only, no display
+  import matplotlib.pyplot as plt
+  return plt
+
+
 def _as_image(window_TxHxWx3):
   frame = np.asarray(window_TxHxWx3)[-1]
   lo, hi = np.percentile(frame, [1, 99])
@@ -42,10 +49,7 @@ def _as_image(window_TxHxWx3):
 
 def save_reconstructions(path, model: HTT, results: dict, step: int, samples: int = 2) -> Path:
   """results: sensor -> (input, masked, reconstruction) batches. One row per sensor sample."""
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
+  plt = _pyplot()
   rows = [(s, i) for s in results for i in range(min(samples, results[s][0].shape[0]))]
   fig, axes = plt.subplots(len(rows), 3, figsize=(9, 2.4 * len(rows)), squeeze=False)
   for r, (sensor, i) in enumerate(rows):
@@ -76,10 +80,7 @@ def save_loss_curves(path, records: list[dict]) -> Path | None:
   """Loss curves from metrics.jsonl records: MAE per sensor, alignment per pair, alpha."""
   if not records:
     return None
-  import matplotlib
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
+  plt = _pyplot()
   steps = [r["step"] for r in records]
   fig, axes = plt.subplots(1, 3, figsize=(15, 4))
   for key in sorted(records[-1]):

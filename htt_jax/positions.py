@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from htt_jax import tokenizers
+
 
 def sincos_1d(dim: int, positions: np.ndarray) -> np.ndarray:
   """[L] positions -> [L, dim] (half sin, half cos; MAE's `get_1d_sincos_pos_embed`)."""
@@ -25,3 +27,8 @@ def sincos_grid(dim: int, grid: tuple[int, ...]) -> np.ndarray:
   coords = np.meshgrid(*[np.arange(n) for n in grid], indexing="ij")
   emb = [sincos_1d(w, c.reshape(-1)) for w, c in zip(widths, coords)]
   return np.concatenate(emb, axis=1).astype(np.float32)
+
+
+def for_sensor(spec, image_size: int | None, dim: int) -> np.ndarray:
+  """[N, dim] embedding of every token position of one sensor's window."""
+  return sincos_grid(dim, tokenizers.token_grid(spec, image_size))
