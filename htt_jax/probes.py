@@ -137,6 +137,9 @@ def write_result(out_dir, result: dict, data: TaskData, preds: list) -> Path:
 def model_config_from_file(path: str) -> ModelConfig:
   """The `model` section of an ml_collections config file (e.g. experiments/configs/htt_cpu.py)."""
   import importlib.util
+  repo_path = Path(__file__).resolve().parents[1] / path
+  if not Path(path).is_file() and repo_path.is_file():
+    path = str(repo_path)
   spec = importlib.util.spec_from_file_location("_probe_config", path)
   if spec is None or spec.loader is None:
     raise FileNotFoundError(f"{path}: not a Python config file")

@@ -124,8 +124,14 @@ class Clock:
     return time.perf_counter() - self.t0
 
 
+REPO = Path(__file__).resolve().parents[1]
+
+
 def load_config(path: str, data_dir, overrides=()):
+  """A config file (relative paths: from the working directory, else from the repository)."""
   import importlib.util
+  if not Path(path).is_file() and (REPO / path).is_file():
+    path = str(REPO / path)
   spec = importlib.util.spec_from_file_location("_reproduce_config", path)
   if spec is None or spec.loader is None:
     raise FileNotFoundError(f"{path}: not a config file")
