@@ -56,31 +56,39 @@ def time_matmul(m: int, k: int, n: int, dtype, repeats: int = 10, warmup: int = 
   for _ in range(warmup):
     f(a, b).block_until_ready()
   times = []
+  cpu0 = time.process_time()
   for _ in range(repeats):
     t0 = time.perf_counter()
     f(a, b).block_until_ready()
     times.append(time.perf_counter() - t0)
+  cpu_s = (time.process_time() - cpu0) / repeats
   sec = statistics.median(times)
+  flop = 2.0 * m * k * n
   return {"m": m, "k": k, "n": n, "dtype": jnp.dtype(dtype).name, "median_s": sec,
-          "gflops": 2.0 * m * k * n / sec / 1e9}
+          "gflops": flop / sec / 1e9, "cpu_s": cpu_s, "gflops_per_cpu_s": flop / cpu_s / 1e9}
 
 
 def measure(dtypes=("float32", "bfloat16"), sizes=(512, 1024, 2048), repeats: int = 10,
             model_shapes: bool = True) -> dict:
   """Peak GFLOP/s per dtype (best median over square sizes) plus every timing.
 
-  Returns {"peak_gflops": {dtype: float}, "model_shape_gflops": {dtype: float}, "runs": [...],
-  "load_avg_1min": float, "backend": str, "devices": int}.
+  Returns {"peak_gflops": {dtype: float}, "model_shape_gflops": {dtype: float},
+  "peak_gflops_per_cpu_s": {dtype: float}, "runs": [...], "load_avg_1min": float, ...}.
+  gflops_per_cpu_s divides by the process's CPU seconds (all threads) instead of wall time: on a
+  CPU shared with other jobs it stays near the machine's rate per busy core while wall-time
+  rates drop with the load.
   """
   out = {"backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
          "devices": jax.device_count(), "load_avg_1min": round(os.getloadavg()[0], 2),
-         "peak_gflops": {}, "model_shape_gflops": {}, "skipped": {}, "runs": []}
+         "peak_gflops": {}, "peak_gflops_per_cpu_s": {}, "model_shape_gflops": {}, "skipped": {},
+         "runs": []}
   for dtype in dtypes:
     if dtype == "bfloat16" and not bf16_supported():
       out["skipped"][dtype] = "no native bfloat16 matmul on this CPU (XLA would emulate it)"
       continue
     runs = [time_matmul(n, n, n, dtype, repeats) for n in sizes]
     out["peak_gflops"][dtype] = max(r["gflops"] for r in runs)
+    out["peak_gflops_per_cpu_s"][dtype] = max(r["gflops_per_cpu_s"] for r in runs)
     if model_shapes:
       shaped = [time_matmul(m, k, n, dtype, repeats) for m, k, n in MODEL_SHAPES]
       runs += shaped

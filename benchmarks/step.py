@@ -66,27 +66,55 @@ def memory_report(compiled) -> dict:
   return out
 
 
+def build_step(cfg):
+  """The trainer's (model, tx, mesh, abstract state, jitted init, jitted step) and where they
+  came from. `htt_jax.trainer` imports the data and checkpoint stack (grain, orbax); where that
+  is missing (a bare accelerator image) the same jit is built here, as `trainer.build` does."""
+  try:
+    from htt_jax import trainer
+  except ImportError as e:
+    import jax
+
+    from htt_jax import optimizer, sharding
+    from htt_jax import train_step as ts
+    from htt_jax.model_summary import build_model
+
+    model = build_model(cfg)
+    tx = optimizer.make_optimizer(cfg.optim, cfg.total_steps)
+    mesh = sharding.make_mesh(cfg.mesh)
+    abstract = jax.eval_shape(lambda: ts.init_state(model, tx, jax.random.key(0)))
+    state_sh = sharding.state_shardings(mesh, abstract)
+    abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract,
+                            state_sh)
+    batch_sh = {"+".join(p): {s: sharding.batch_sharding(mesh) for s in p} for p in model.pairs}
+    init_fn = jax.jit(lambda key: ts.init_state(model, tx, key), out_shardings=state_sh)
+    step_fn = jax.jit(ts.make_train_step(model, tx, cfg),
+                      in_shardings=(state_sh, batch_sh, sharding.replicated(mesh)),
+                      out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
+    return (model, tx, mesh, abstract, init_fn, step_fn), f"benchmarks.step ({e})"
+  return trainer.build(cfg), "htt_jax.trainer.build"
+
+
 def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -> dict:
   """Compiles the trainer's step for `cfg` and times it per phase (no peak, no MFU).
 
   Returns {"compile_s", "xla_flops", "phases": {phase: {...}}, "memory": {...}, ...}.
   """
   import jax
-  import jax.numpy as jnp
   import numpy as np
 
-  from htt_jax import flops, sharding, trainer
+  from htt_jax import flops, sharding
   from htt_jax.model_summary import xla_flops
   from htt_jax.synthetic_batch import synthetic_batch
 
   if steps < 10:
     raise ValueError(f"--steps={steps}: the median needs at least 10 timed steps")
-  model, _, mesh, abstract, init_fn, step_fn = trainer.build(cfg)
-  out = {"batch_size": cfg.batch_size, "dtype_mm": cfg.model.dtype_mm,
+  (model, _, mesh, abstract, init_fn, step_fn), built_by = build_step(cfg)
+  out = {"step_built_by": built_by, "batch_size": cfg.batch_size, "dtype_mm": cfg.model.dtype_mm,
          "image_size": cfg.model.image_size, "devices": jax.device_count(),
          "tokens_per_sensor": {s.name: model.num_tokens(s.name) for s in model.specs},
          "phases": {}}
-  with mesh:
+  with jax.set_mesh(mesh):
     batch = sharding.global_batch(mesh, synthetic_batch(model, cfg.batch_size))
     key = jax.random.key(0)
     t0 = time.perf_counter()
@@ -135,11 +163,16 @@ def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -
 
 
 def add_mfu(result: dict, peak: dict) -> dict:
-  """Adds MFU against `peak["peak_gflops"][dtype_mm]` to every phase of a `measure` result."""
-  gflops = peak["peak_gflops"].get(result["dtype_mm"])
-  result["peak_gflops"] = gflops
+  """Adds MFU against `peak["peak_gflops"][dtype_mm]` to every phase of a `measure` result, and
+  on CPU the CPU-time MFU: FLOPs per CPU second of the step over those of the peak matmul."""
+  dtype = result["dtype_mm"]
+  gflops = peak["peak_gflops"].get(dtype)
+  per_cpu_s = peak.get("peak_gflops_per_cpu_s", {}).get(dtype)
+  result["peak_gflops"], result["peak_gflops_per_cpu_s"] = gflops, per_cpu_s
   for p in result["phases"].values():
     p["mfu"] = p["achieved_gflops"] / gflops if gflops else None
+    if per_cpu_s and result.get("backend", "cpu") == "cpu":
+      p["mfu_cpu_time"] = p["analytic_flops"] / p["cpu_s_per_step"] / 1e9 / per_cpu_s
   return result
 
 
@@ -157,12 +190,14 @@ def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(5
          "matmul_precision": str(jax.config.jax_default_matmul_precision)}
   peaks = []
   if with_peak:
-    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False)["peak_gflops"])
+    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False))
   res.update(measure(cfg, steps=steps, warmup=warmup, phases=phases))
   if with_peak:
-    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False)["peak_gflops"])
-    res["peak_gflops_before_after"] = [p.get(dtype) for p in peaks]
-    add_mfu(res, {"peak_gflops": {dtype: max(p.get(dtype, 0.0) for p in peaks) or None}})
+    peaks.append(peak_lib.measure((dtype,), peak_sizes, model_shapes=False))
+    res["peak_gflops_before_after"] = [p["peak_gflops"].get(dtype) for p in peaks]
+    best = lambda key: max(p[key].get(dtype) or 0.0 for p in peaks) or None
+    add_mfu(res, {"peak_gflops": {dtype: best("peak_gflops")},
+                  "peak_gflops_per_cpu_s": {dtype: best("peak_gflops_per_cpu_s")}})
   res["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
   return res
 
@@ -182,9 +217,11 @@ def _summary_lines(res: dict) -> list[str]:
            f"{res['load_avg_1min_before']} -> {res['load_avg_1min_after']}"]
   for name, p in res["phases"].items():
     mfu = p.get("mfu")
+    cpu_mfu = p.get("mfu_cpu_time")
     lines.append(f"{name:5s}: {p['step_s_median'] * 1e3:.1f} ms/step | {p['samples_per_s']:.1f} "
                  f"samples/s | {p['analytic_flops'] / 1e9:.1f} GFLOP | {p['achieved_gflops']:.1f} "
-                 f"GFLOP/s | MFU {mfu * 100 if mfu else float('nan'):.1f} %")
+                 f"GFLOP/s | MFU {mfu * 100 if mfu else float('nan'):.1f} % | CPU s/step "
+                 f"{p['cpu_s_per_step']:.3f} (CPU-time MFU {cpu_mfu * 100 if cpu_mfu else float('nan'):.1f} %)")
   return lines
 
 

@@ -128,12 +128,12 @@ def profile(cfg, *, phase: str = "align", steps: int = 3, top: int = 25) -> dict
   import jax
   import numpy as np
 
-  from benchmarks.step import _phase_step
-  from htt_jax import sharding, trainer
+  from benchmarks.step import _phase_step, build_step
+  from htt_jax import sharding
   from htt_jax.synthetic_batch import synthetic_batch
 
-  model, _, mesh, abstract, init_fn, step_fn = trainer.build(cfg)
-  with mesh:
+  (model, _, mesh, abstract, init_fn, step_fn), _ = build_step(cfg)
+  with jax.set_mesh(mesh):
     batch = sharding.global_batch(mesh, synthetic_batch(model, cfg.batch_size))
     key = jax.random.key(0)
     compiled = step_fn.lower(abstract, batch, key).compile()

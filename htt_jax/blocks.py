@@ -2,6 +2,11 @@
 
 Matmuls run in `dtype_mm` (float32 or bfloat16) with float32 parameters; layer norms and the
 attention softmax run in float32 (`jax.nn.dot_product_attention` upcasts its logits).
+
+Parameters keep the layout of separate `nn.DenseGeneral` query / key / value projections
+({'query': {'kernel': [D, H, K], 'bias': [H, K]}, ...}), but projections that read the same
+input run as one matmul: q, k, v of self-attention, k, v of cross-attention (fewer, larger
+matmuls; measured in BUILD_NOTES.md).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Dtype = Any
 
@@ -26,22 +32,58 @@ def layer_norm(name):
   return nn.LayerNorm(epsilon=1e-6, dtype=jnp.float32, name=name)
 
 
+class Projection(nn.Module):
+  """The parameters of `nn.DenseGeneral(shape)` over a last axis of `in_dim` (same names, shapes
+  and initial values), returned instead of applied so several can share one matmul."""
+
+  shape: tuple[int, ...]
+  in_dim: int
+
+  @nn.compact
+  def __call__(self):
+    def kernel_init(rng, shape, dtype=jnp.float32):  # as DenseGeneral: init flat, then reshape
+      return _kernel_init(rng, (shape[0], int(np.prod(shape[1:]))), dtype).reshape(shape)
+
+    kernel = self.param("kernel", kernel_init, (self.in_dim,) + self.shape)
+    bias = self.param("bias", nn.initializers.zeros, self.shape)
+    return kernel, bias
+
+
+def project(x_BxLxD, projections, dtype_mm):
+  """x @ [W_1 | W_2 | ...] + [b_1 | ...] as one matmul -> one [B, L, *shape] array per projection."""
+  kernels = jnp.stack([k for k, _ in projections], axis=1).astype(dtype_mm)  # D, P, H, K
+  biases = jnp.stack([b for _, b in projections], axis=0).astype(dtype_mm)  # P, H, K
+  y = jnp.einsum("bld,dphk->blphk", x_BxLxD.astype(dtype_mm), kernels) + biases
+  return [y[:, :, i] for i in range(len(projections))]
+
+
 class Attention(nn.Module):
-  """Multi-head attention of queries [B, Lq, D] over keys/values [B, Lk, D]."""
+  """Multi-head attention of queries [B, Lq, D] over keys/values [B, Lk, D] (context), or over
+  the queries themselves when no context is given (self-attention)."""
 
   dim: int
   num_heads: int
   dtype_mm: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x_BxLxD, context_BxSxD):
+  def __call__(self, x_BxLxD, context_BxSxD=None):
     head_dim = self.dim // self.num_heads
     shape = (self.num_heads, head_dim)
-    q = dense(shape, self.dtype_mm, "query")(x_BxLxD)
-    k = dense(shape, self.dtype_mm, "key")(context_BxSxD)
-    v = dense(shape, self.dtype_mm, "value")(context_BxSxD)
+    d_in = x_BxLxD.shape[-1]
+    q_p, k_p, v_p = (Projection(shape, d_in, name=n)() for n in ("query", "key", "value"))
+    if context_BxSxD is None:  # self-attention: q, k, v in one matmul
+      q, k, v = project(x_BxLxD, (q_p, k_p, v_p), self.dtype_mm)
+    else:
+      (q,) = project(x_BxLxD, (q_p,), self.dtype_mm)
+      k, v = project(context_BxSxD, (k_p, v_p), self.dtype_mm)
     out_BxLxHxK = jax.nn.dot_product_attention(q, k, v)
     return dense(self.dim, self.dtype_mm, "out", axis=(-2, -1))(out_BxLxHxK)
+
+
+def gelu(x):
+  """Exact (erf) GELU as 0.5 x (1 + erf(x / sqrt 2)): the same function as
+  `nn.gelu(approximate=False)`, which XLA lowers through erfc at twice the cost on CPU."""
+  return 0.5 * x * (1.0 + jax.lax.erf(x * np.asarray(1 / np.sqrt(2), x.dtype)))
 
 
 class Mlp(nn.Module):
@@ -52,7 +94,7 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x):
     x = dense(int(self.dim * self.mlp_ratio), self.dtype_mm, "fc1")(x)
-    x = nn.gelu(x, approximate=False)
+    x = gelu(x)
     return dense(self.dim, self.dtype_mm, "fc2")(x)
 
 
@@ -67,7 +109,7 @@ class Block(nn.Module):
   @nn.compact
   def __call__(self, x_BxLxD):
     y = layer_norm("norm1")(x_BxLxD)
-    x_BxLxD = x_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="attn")(y, y)
+    x_BxLxD = x_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="attn")(y)
     y = layer_norm("norm2")(x_BxLxD)
     return x_BxLxD + Mlp(self.dim, self.mlp_ratio, self.dtype_mm, name="mlp")(y)
 
@@ -84,7 +126,7 @@ class CrossBlock(nn.Module):
   @nn.compact
   def __call__(self, q_BxLxD, source_BxSxD):
     y = layer_norm("norm1")(q_BxLxD)
-    q_BxLxD = q_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="self_attn")(y, y)
+    q_BxLxD = q_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="self_attn")(y)
     y = layer_norm("norm2")(q_BxLxD)
     s = layer_norm("norm_source")(source_BxSxD)
     q_BxLxD = q_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="cross_attn")(y, s)

@@ -6,6 +6,10 @@ Per paired sample and for each sensor i of the pair:
   3. For i -> j: z_v^j = T(sg(E_j(x_v^j))) from the visible target subset only; P_ij(h_i, z_v^j)
      regresses sg(h_j) at the masked target positions.
   L = L_MAE + alpha_t * L_Align.
+
+The trunk is shared, so each pass runs it once per sequence length: sensors whose token sets
+have the same length (the two optical sensors) are concatenated along the batch axis
+(`trunk_by_length`): the same per-sample computation in fewer, larger matmuls.
 """
 
 from __future__ import annotations
@@ -15,12 +19,13 @@ from typing import Any, Callable
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from htt_jax import losses
 from htt_jax import schedules
 from htt_jax import tokenizers
-from htt_jax.model import HTT, embed, predictor_name
+from htt_jax.model import HTT, all_ids, predictor_name
 
 
 @flax.struct.dataclass
@@ -50,43 +55,74 @@ def _sensor_rng(rng, model: HTT, sensor: str):
   return jax.random.fold_in(rng, [s.name for s in model.specs].index(sensor))
 
 
+def trunk_by_length(model: HTT, params, tokens: dict) -> dict:
+  """{key: [B_k, L_k, D]} -> {key: T(tokens)}; entries of equal [L, D] and dtype share one
+  trunk call on their concatenation along the batch axis (attention and layer norms act per
+  sample, so each sample's result is unchanged)."""
+  groups: dict = {}
+  for key, t in tokens.items():
+    groups.setdefault((t.shape[1:], t.dtype), []).append(key)
+  out = {}
+  for keys in groups.values():
+    if len(keys) == 1:
+      out[keys[0]] = model.trunk(params, tokens[keys[0]])
+      continue
+    sizes = np.cumsum([tokens[k].shape[0] for k in keys])[:-1]
+    z = model.trunk(params, jnp.concatenate([tokens[k] for k in keys], axis=0))
+    out.update(zip(keys, jnp.split(z, sizes, axis=0)))
+  return {key: out[key] for key in tokens}
+
+
 def mae_losses(model: HTT, params, x_by_sensor, rng) -> dict[str, jax.Array]:
   """Eq. (1): per-sensor masked reconstruction loss."""
-  out = {}
+  patches, ids, visible = {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
-    patches = tokenizers.patchify(spec, x)
-    b, n, _ = patches.shape
+    patches[sensor] = tokenizers.patchify(spec, x)
+    b, n, _ = patches[sensor].shape
     keep, mask = tokenizers.random_masking(_sensor_rng(rng, model, sensor), b, n, spec.mae_mask_ratio)
-    visible = tokenizers.gather_tokens(patches, keep)
-    z_v = model.trunk(params, model.encode_tokens(params, sensor, visible, keep))
-    pred = model.decode(params, sensor, z_v, keep, mask)
-    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches, mask))
+    ids[sensor] = (keep, mask)
+    visible[sensor] = model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches[sensor], keep),
+                                          keep)
+  z_v = trunk_by_length(model, params, visible)
+  out = {}
+  for sensor, (keep, mask) in ids.items():
+    pred = model.decode(params, sensor, z_v[sensor], keep, mask)
+    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches[sensor], mask))
   return out
 
 
 def full_pass(model: HTT, params, x_by_sensor) -> dict[str, jax.Array]:
   """h_i = T(sg(E_i(x_i))) on all tokens; one pass per sensor serves as source (i -> j) and as
   target (j -> i)."""
-  return {s: embed(model, params, s, x, block_encoder_grad=True) for s, x in x_by_sensor.items()}
+  tokens = {}
+  for sensor, x in x_by_sensor.items():
+    patches = tokenizers.patchify(model.spec(sensor), x)
+    ids = all_ids(patches.shape[0], patches.shape[1])
+    # sg at the encoder output: alignment gradients never reach E_i (paper §4.2).
+    tokens[sensor] = jax.lax.stop_gradient(model.encode_tokens(params, sensor, patches, ids))
+  return trunk_by_length(model, params, tokens)
 
 
 def align_predictions(model: HTT, params, x_by_sensor, h, rng, *, target_from_full_pass=False):
   """P_ij(h_i, z_v^j) for every ordered pair: name -> (pred [B, M, D], keep_ids, mask_ids)."""
-  out = {}
+  ids, z_v = {}, {}
   for k, (src, tgt) in enumerate(model.ordered_pairs()):
-    spec = model.spec(tgt)
+    name, spec = predictor_name(src, tgt), model.spec(tgt)
     b, n, _ = h[tgt].shape
     keep, mask = tokenizers.random_masking(jax.random.fold_in(rng, k), b, n, spec.target_mask_ratio)
+    ids[name] = (src, tgt, keep, mask)
     if target_from_full_pass:
       # Literal reading (ablation only): z_v^j gathered from the full pass sees masked tokens.
-      z_v = tokenizers.gather_tokens(h[tgt], keep)
+      z_v[name] = tokenizers.gather_tokens(h[tgt], keep)
     else:
       patches = tokenizers.gather_tokens(tokenizers.patchify(spec, x_by_sensor[tgt]), keep)
       # sg at the encoder output: alignment gradients never reach E_j (paper §4.2).
-      z_v = model.trunk(params, jax.lax.stop_gradient(model.encode_tokens(params, tgt, patches, keep)))
-    out[predictor_name(src, tgt)] = (model.predict(params, src, tgt, h[src], z_v, keep, mask), keep, mask)
-  return out
+      z_v[name] = jax.lax.stop_gradient(model.encode_tokens(params, tgt, patches, keep))
+  if not target_from_full_pass:
+    z_v = trunk_by_length(model, params, z_v)
+  return {name: (model.predict(params, src, tgt, h[src], z_v[name], keep, mask), keep, mask)
+          for name, (src, tgt, keep, mask) in ids.items()}
 
 
 def align_losses(model: HTT, params, x_by_sensor, rng, *, target_from_full_pass=False):
