@@ -343,7 +343,7 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
   meta = {"scale": dataclasses.asdict(scale), "data": str(Path(data_dir).resolve()),
           "backbones": {k: str(v) for k, v in paths.items()}, "sensors": list(sensors),
           "tasks": list(tasks), "unseen": unseen_info, "wall_seconds": round(clock.elapsed(), 1),
-          "phases": clock.phases}
+          "cpu_seconds": round(_cpu_seconds(), 1), "phases": clock.phases}
   tables = reproduce_tables.all_tables(runner.results, sensors, meta)
   claims = reproduce_claims.check_all(runner.results, sensors, meta)
   probe_report.write_text_atomic(out / "tables.md", tables)
@@ -354,6 +354,13 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
   log(reproduce_claims.markdown(claims))
   log(f"reproduce finished in {clock.elapsed() / 60:.1f} min; phases {json.dumps(clock.phases)}")
   return {"meta": meta, "claims": claims, "results": results}
+
+
+def _cpu_seconds() -> float:
+  """User + system CPU time of this process (on a shared machine, wall time says little)."""
+  import resource
+  r = resource.getrusage(resource.RUSAGE_SELF)
+  return r.ru_utime + r.ru_stime
 
 
 def _slim(results: dict) -> dict:

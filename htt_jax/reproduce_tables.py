@@ -149,7 +149,9 @@ def all_tables(results, sensors, meta) -> str:
       f"steps x {lin['batch_size']}. Scratch = the same E_i + T architecture randomly initialised per "
       f"seed and trained with the head. Mean ± std over seeds (std with ddof = 1); Overall = mean "
       f"over the four sensors per seed. T3 and SITR (external optical-only models pretrained on real "
-      f"data) are not reproduced. Total wall time {meta['wall_seconds'] / 60:.1f} min.",
+      f"data) are not reproduced. Wall time of this invocation {meta['wall_seconds'] / 60:.1f} min "
+      f"(CPU time {meta.get('cpu_seconds', float('nan')) / 60:.1f} min; finished pieces of "
+      f"earlier invocations are reused).",
       "",
       "## Table 1 analogue: object classification (20-class top-1 accuracy, %, finetuned)", "",
       method_by_sensor_table(results, "finetune", methods, sensors, "classification", "accuracy", labels),
