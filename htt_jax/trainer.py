@@ -205,7 +205,10 @@ def train(cfg, workdir) -> dict:
         state, metrics = step_fn(state, batch, base_key)
         step += 1
         pending.append((step, metrics))
-        save = step % cfg.checkpoint_every == 0 or step == cfg.total_steps or stop.requested
+        # Read the flag once per step: its handler runs whenever the main thread wakes up (often
+        # right after the blocking flush below), and a stop must not skip the save it promises.
+        stopping = stop.requested
+        save = step % cfg.checkpoint_every == 0 or step == cfg.total_steps or stopping
         if save or step % cfg.log_every == 0:
           flush(step)
         if save:
@@ -214,7 +217,7 @@ def train(cfg, workdir) -> dict:
           results = jax.device_get(recon(state.params, ts.flatten_batch(model, batch), base_key))
           figures.save_reconstructions(workdir / "figures" / f"reconstructions_{step:07d}.png", model,
                                        results, step)
-        if stop.requested:
+        if stopping:
           break
     finally:
       ckpt.close()

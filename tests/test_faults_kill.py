@@ -1,4 +1,4 @@
-"""Fault injection, training: SIGKILL at random moments (during asynchronous saves too).
+"""Fault injection, training: SIGKILL at random moments (during asynchronous saves too), SIGTERM.
 
 Ten kills in a row of one tiny pretraining run, at moments drawn from three kinds: while a
 checkpoint is being written asynchronously (its temporary folder exists; the run has completed
@@ -34,9 +34,9 @@ SEED = int(os.environ.get("HTT_FAULTS_SEED", 0))
 STEPS = max(STEPS, 4 * KILLS + 8)  # each kill lets the run advance a few steps
 
 
-def _args(workdir, data):
+def _args(workdir, data, every=EVERY):
   return pr.tiny_args(workdir, data, f"--config.total_steps={STEPS}",
-                      f"--config.checkpoint_every={EVERY}", f"--config.keep_checkpoints={KEEP}",
+                      f"--config.checkpoint_every={every}", f"--config.keep_checkpoints={KEEP}",
                       "--config.log_every=1", "--config.export_backbone=False")
 
 
@@ -104,18 +104,32 @@ def _resumed_step(log_text: str) -> int | None | str:
   return ""
 
 
-def test_ten_sigkills_at_random_moments_lose_nothing(tiny_dataset, tmp_path):
-  rng = random.Random(SEED)
-  ref, work = tmp_path / "reference", tmp_path / "killed"
-
-  # The uninterrupted run, timed to learn how long a start takes on this machine.
-  with open(tmp_path / "reference.log", "w") as log:
+@pytest.fixture(scope="module")
+def reference(tiny_dataset, tmp_path_factory):
+  """(workdir, seconds to its first step) of the uninterrupted run."""
+  ref = tmp_path_factory.mktemp("reference") / "run"
+  with open(ref.parent / "reference.log", "w") as log:
     proc = _start(_args(ref, tiny_dataset), log)
     t0 = time.monotonic()
     _wait(proc, lambda: _lines(ref / "metrics.jsonl") > 0, "the first step")
     startup_s = time.monotonic() - t0
-    assert proc.wait(timeout=900) == 0, (tmp_path / "reference.log").read_text()[-3000:]
+    assert proc.wait(timeout=900) == 0, (ref.parent / "reference.log").read_text()[-3000:]
+  return ref, startup_s
 
+
+def _same_as_reference(work, ref) -> None:
+  got, want = _state(work, STEPS), _state(ref, STEPS)
+  assert got[1] == want[1]  # Grain iterator state: the same data order
+  assert sorted(got[0]) == sorted(want[0])
+  different = [k for k in want[0] if not np.array_equal(got[0][k], want[0][k])]
+  assert not different, different[:5]  # params, optimizer state and step, bitwise
+  assert pr.losses(work) == pr.losses(ref)  # every step's loss, bitwise
+
+
+def test_ten_sigkills_at_random_moments_lose_nothing(reference, tiny_dataset, tmp_path):
+  rng = random.Random(SEED)
+  ref, startup_s = reference
+  work = tmp_path / "killed"
   startups = [startup_s]  # seconds to the first step (the reference's includes compiling)
   modes = (["save", "steps", "save", "start", "steps"] * KILLS)[:KILLS]  # save:steps:start 2:2:1
   rng.shuffle(modes)
@@ -177,9 +191,33 @@ def test_ten_sigkills_at_random_moments_lose_nothing(tiny_dataset, tmp_path):
                     "records": records}))
   assert saves_hit >= 1, records  # the test must have hit the asynchronous save at least once
 
-  got, want = _state(work, STEPS), _state(ref, STEPS)
-  assert got[1] == want[1]  # Grain iterator state: the same data order
-  assert sorted(got[0]) == sorted(want[0])
-  different = [k for k in want[0] if not np.array_equal(got[0][k], want[0][k])]
-  assert not different, different[:5]  # params, optimizer state and step, bitwise
-  assert pr.losses(work) == pr.losses(ref)  # every step's loss, bitwise
+  _same_as_reference(work, ref)
+
+
+def test_sigterm_saves_the_step_it_stops_at_and_resuming_loses_nothing(reference, tiny_dataset,
+                                                                       tmp_path):
+  """SIGTERM (a scheduler's preemption, or Ctrl-C) at random moments, three times: each run
+  exits 0 with a checkpoint at the last step it logged (no scheduled save in between: only the
+  stop saves), and the finished run equals the uninterrupted one."""
+  rng = random.Random(f"{SEED}-sigterm")
+  ref, _ = reference
+  work = tmp_path / "stopped"
+  args = _args(work, tiny_dataset, every=10 * STEPS)
+  for i in range(3):
+    logged_before = _lines(work / "metrics.jsonl")
+    log_path = tmp_path / f"sigterm{i}.log"
+    with open(log_path, "w") as log:
+      proc = _start(args, log)
+      k = rng.randint(1, 4)
+      _wait(proc, lambda: _lines(work / "metrics.jsonl") >= logged_before + k, f"{k} steps")
+      time.sleep(rng.uniform(0.0, 0.3))
+      assert proc.poll() is None, f"run {i} finished before its SIGTERM"
+      proc.send_signal(signal.SIGTERM)
+      assert proc.wait(timeout=600) == 0, log_path.read_text()[-3000:]
+    complete, tmp = _listing(work)
+    last_logged = max(pr.losses(work))
+    assert complete and complete[-1] == last_logged and tmp == [], (i, complete, last_logged)
+  with open(tmp_path / "final.log", "w") as log:
+    proc = _start(args, log)
+    assert proc.wait(timeout=900) == 0, (tmp_path / "final.log").read_text()[-3000:]
+  _same_as_reference(work, ref)
