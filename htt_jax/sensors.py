@@ -7,6 +7,8 @@ library needs editing. Numbers are the paper's appendix ("Patching", "Masking ra
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import Literal
 
 Family = Literal["optical", "taxel"]
@@ -57,6 +59,16 @@ class SensorSpec:
       ratio = getattr(self, key)
       if not 0.0 < ratio < 1.0:
         raise ValueError(f"sensor {self.name!r}: {key} must be in (0, 1), got {ratio}")
+    if not (isinstance(self.rate_hz, numbers.Real) and math.isfinite(self.rate_hz) and self.rate_hz > 0):
+      raise ValueError(f"sensor {self.name!r}: rate_hz must be a finite number of hertz > 0, got "
+                       f"{self.rate_hz!r}")
+    if not (isinstance(self.patch_time, numbers.Integral) and self.patch_time >= 1):
+      raise ValueError(f"sensor {self.name!r}: patch_time must be an integer >= 1 (frames per token), "
+                       f"got {self.patch_time!r}")
+    if self.frames_per_window < self.patch_time:
+      raise ValueError(
+          f"sensor {self.name!r}: rate_hz={self.rate_hz} gives {self.frames_per_window} frame(s) per "
+          f"{WINDOW_SECONDS} s window, fewer than patch_time={self.patch_time}: no token fits")
     if self.frames_per_window % self.patch_time:
       raise ValueError(
           f"sensor {self.name!r}: {self.frames_per_window} frames per window is not a multiple of "

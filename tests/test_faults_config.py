@@ -217,6 +217,15 @@ def test_bad_sensor_specs_fail_naming_the_sensor():
   for change in cases:
     with pytest.raises(ValueError, match="sensor 'fuzz'"):
       _spec(**change)
+  # Rates and temporal patches that leave no token (or divide by zero) name the field.
+  fields = [(dict(rate_hz=0.0), "rate_hz"), (dict(rate_hz=-100.0), "rate_hz"),
+            (dict(rate_hz=float("nan")), "rate_hz"), (dict(rate_hz=float("inf")), "rate_hz"),
+            (dict(rate_hz="100"), "rate_hz"), (dict(rate_hz=1.0), "rate_hz=1.0 gives 0 frame"),
+            (dict(patch_time=0), "patch_time"), (dict(patch_time=-4), "patch_time"),
+            (dict(patch_time=2.0), "patch_time"), (dict(patch_time=40), "rate_hz=100.0 gives 20 frame")]
+  for change, field in fields:
+    with pytest.raises(ValueError, match=f"sensor 'fuzz': {field}"):
+      _spec(**change)
   # A manifest carries specs as JSON: a damaged one fails the same way when it is read back.
   d = dataclasses.asdict(sensors.get("xela"))
   d["mae_mask_ratio"] = 1.0
