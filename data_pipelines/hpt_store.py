@@ -73,7 +73,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import tensorstore as ts
 
-from data_pipelines import zarr_arrays
+from data_pipelines import temp_siblings, zarr_arrays
 from data_pipelines.channel_stats import ChannelStats
 from data_pipelines.episode import FOLDS, SLIP_CLASSES, SPLITS, Episode
 from data_pipelines.zarr_arrays import StoreError
@@ -379,7 +379,8 @@ def write_shard(dataset_dir, shard_name: str, episodes: Iterable[Episode]) -> di
   final = shards_dir / shard_name
   if final.exists():
     raise FileExistsError(f"{final}: shard already exists (shards are never edited)")
-  tmp = shards_dir / f".tmp-{shard_name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+  temp_siblings.remove_dead(shards_dir, f".tmp-{shard_name}-")  # left by killed writers
+  tmp = temp_siblings.new(shards_dir, f".tmp-{shard_name}-")
   try:
     writer = _ShardWriter(tmp, shard_name)
     for ep in episodes:

@@ -30,7 +30,6 @@ import pathlib
 import re
 import shutil
 import sys
-import uuid
 
 import cv2
 import numpy as np
@@ -43,6 +42,7 @@ from data_pipelines import ingest_timeline
 from data_pipelines import ingest_video
 from data_pipelines import recording_spec
 from data_pipelines import slip_labels
+from data_pipelines import temp_siblings
 from data_pipelines.ingest_logs import RecordingError
 from data_pipelines.recording_spec import SpecError
 from htt_jax import sensors
@@ -241,7 +241,8 @@ def ingest(spec_path, out_dir, *, sensor_files=(), append: bool = False, shard: 
   else:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
       raise FileExistsError(f"{out}: already exists and is not empty (use --append to add a shard)")
-    target = out.parent / f".{out.name}.ingest-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    temp_siblings.remove_dead(out.parent, f".{out.name}.ingest-")  # left by killed runs
+    target = temp_siblings.new(out.parent, f".{out.name}.ingest-")
   reports: list[EpisodeReport] = []
   shapes: dict[str, tuple[tuple[int, ...], str]] = {}
   bar = tqdm.tqdm(spec.episodes, desc=f"ingest {spec.name}", unit="episode", disable=not progress,

@@ -255,7 +255,7 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
   Raises:
     FileExistsError if `out_dir` exists and not `overwrite`; KeyError for an unknown preset.
   """
-  from data_pipelines import hpt_store
+  from data_pipelines import hpt_store, temp_siblings
   if preset not in PRESETS:
     raise KeyError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
   p = PRESETS[preset]
@@ -266,8 +266,8 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
   jobs = shard_jobs(p, seed, splits)
   # Expensive shards first (optical-heavy), so the pool's tail is short.
   order = sorted(range(len(jobs)), key=lambda i: -_cost(jobs[i]))
-  tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-  shutil.rmtree(tmp, ignore_errors=True)
+  temp_siblings.remove_dead(out.parent, f".{out.name}.tmp-")  # left by killed runs
+  tmp = temp_siblings.new(out.parent, f".{out.name}.tmp-")
   tmp.mkdir(parents=True)
   t0 = time.perf_counter()
   total = sum(len(j.specs) for j in jobs)

@@ -34,7 +34,7 @@ def simulate_classification(out_dir, *, sensor: str = "gelsight", preset: str = 
     episodes_per_object: override of the preset's classification episodes per object.
     seconds: override of the preset's classification episode duration.
   """
-  from data_pipelines import hpt_store, sim_episodes, sim_objects, simulator
+  from data_pipelines import hpt_store, sim_episodes, sim_objects, simulator, temp_siblings
   from data_pipelines.sim_motions import MOTIONS
   from htt_jax import sensors as sensor_registry
 
@@ -42,8 +42,8 @@ def simulate_classification(out_dir, *, sensor: str = "gelsight", preset: str = 
   n = episodes_per_object or p.classification_episodes
   duration = seconds or p.classification_seconds
   out = Path(out_dir)
-  tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-  shutil.rmtree(tmp, ignore_errors=True)
+  temp_siblings.remove_dead(out.parent, f".{out.name}.tmp-")  # left by killed runs
+  tmp = temp_siblings.new(out.parent, f".{out.name}.tmp-")
   rng = np.random.default_rng([seed, SEED_CODE])
   t0 = time.perf_counter()
 

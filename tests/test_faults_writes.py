@@ -5,7 +5,7 @@ code runs) at a random episode, at a random moment after its first shard is comp
 the worst moment: with the manifest written, just before the finished dataset is renamed into
 place. After every kill the target directory must not be accepted as a dataset by the loader,
 the validator or the Grain pipeline; running the same command again must then complete it, equal
-to a dataset written without interruption.
+to a dataset written without interruption, and remove the temp folders the killed runs left.
 """
 
 import os
@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, ingest, ingest_export, pipeline, validate
+from data_pipelines import hpt_store, ingest, ingest_export, pipeline, temp_siblings, validate
 from data_pipelines.zarr_arrays import StoreError
 from tests import pretrain_runner as pr
 from tests import store_fixtures as F
@@ -144,7 +144,31 @@ def _kill_three_ways_then_complete(module, args, out, episodes, reference, rng, 
   assert proc.returncode == 0, proc.stderr[-3000:]
   assert [p for p in validate.validate(out) if p.error] == []
   _same_dataset(out, reference)
+  # The three killed runs' temp folders (one holding a whole dataset) are gone.
+  assert sorted(p.name for p in out.parent.glob(f".{out.name}.*")) == []
   return kills
+
+
+def test_temp_folders_of_dead_writers_are_removed_and_live_ones_kept(tmp_path):
+  """A rerun removes what killed writers left, never the temp folder of a running writer (a
+  concurrent run for the same output), another host's (shared file system) or another output's."""
+  live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  host = temp_siblings._host()
+  names = {"dead": f".out.tmp-{dead.pid}-{host}-0123abcd", "live": f".out.tmp-{live.pid}-{host}-0123abcd",
+           "mine": temp_siblings.new(tmp_path, ".out.tmp-").name,
+           "other_host": f".out.tmp-{dead.pid}-{host}x-0123abcd",
+           "other_output": f".out2.tmp-{dead.pid}-{host}-0123abcd"}
+  try:
+    for name in names.values():
+      (tmp_path / name / "shards").mkdir(parents=True)
+    removed = temp_siblings.remove_dead(tmp_path, ".out.tmp-")
+    assert [p.name for p in removed] == [names["dead"]]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(v for k, v in names.items() if k != "dead")
+  finally:
+    live.kill()
+    live.wait()
 
 
 def test_killed_ingestion_leaves_no_dataset_and_rerunning_completes_it(tmp_path):
