@@ -173,7 +173,7 @@ def train(cfg, workdir) -> dict:
   log(f"{how}; data {root}; mesh {dict(mesh.shape)}; {jax.device_count()} device(s), "
       f"{jax.process_count()} process(es)")
   meta = checkpointing.meta_json(cfg)
-  writer = MetricsWriter(workdir, enabled=primary)
+  writer = MetricsWriter(workdir, enabled=primary, resume_step=start)
   recon = figures.reconstruct_fn(model) if cfg.figure_every and jax.process_count() == 1 else None
   base_key = jax.random.key(cfg.seed)
   pending: list[tuple[int, dict]] = []

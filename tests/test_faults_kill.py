@@ -23,6 +23,7 @@ import time
 import numpy as np
 import pytest
 
+from htt_jax.metrics_writer import read_metrics
 from tests import pretrain_runner as pr
 
 pytestmark = [pytest.mark.faults, pytest.mark.slow]  # ~12 process starts: minutes on 2 cores
@@ -124,6 +125,9 @@ def _same_as_reference(work, ref) -> None:
   different = [k for k in want[0] if not np.array_equal(got[0][k], want[0][k])]
   assert not different, different[:5]  # params, optimizer state and step, bitwise
   assert pr.losses(work) == pr.losses(ref)  # every step's loss, bitwise
+  # One record per step: steps a killed run logged after its last checkpoint are not repeated.
+  steps = [r["step"] for r in read_metrics(work)]
+  assert steps == list(range(1, STEPS + 1)), steps
 
 
 def test_ten_sigkills_at_random_moments_lose_nothing(reference, tiny_dataset, tmp_path):
