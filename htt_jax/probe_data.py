@@ -1,4 +1,5 @@
-"""A downstream task's windows in memory: model-ready inputs and labels of the train and test folds.
+"""A downstream task's windows in memory: model-ready inputs and labels of the train, validation and
+test folds.
 
 The windows come through the Grain pipeline (`data_pipelines.pipeline.task_dataset`, one ordered
 pass per fold), so a probe sees exactly what pretraining saw. The pipeline normalises with the
@@ -40,6 +41,7 @@ class TaskData:
   class_names: tuple[str, ...]  # () for force
   data_dir: str
   norm_stats: tuple[np.ndarray, np.ndarray]  # (mean [C], std [C]) the inputs are normalised with
+  val: Fold | None = None  # selects probe hyper-parameters; None when the split has no such fold
 
 
 def class_names(manifest: dict, task: str, labels: np.ndarray) -> tuple[str, ...]:
@@ -108,9 +110,10 @@ def read_fold(data_dir, task: str, sensor: str, fold: str, *, image_size: int | 
 
 
 def load_task(data_dir, task: str, sensor: str, *, image_size: int | None, norm_stats=None,
-              train_fold: str = "train", test_fold: str = "test", batch_size: int = 64,
-              max_train: int | None = None, max_test: int | None = None) -> TaskData:
-  """Train and test folds of one task for one sensor.
+              train_fold: str = "train", test_fold: str = "test", val_fold: str | None = "val",
+              batch_size: int = 64, max_train: int | None = None,
+              max_test: int | None = None) -> TaskData:
+  """Train, test and (when the split has it) validation folds of one task for one sensor.
 
   Args:
     data_dir: an HPT store with the split `task`.
@@ -119,7 +122,9 @@ def load_task(data_dir, task: str, sensor: str, *, image_size: int | None, norm_
     image_size: the model's optical input side (None: the stored size).
     norm_stats: (mean [C], std [C]) to normalise with (a backbone's); None: the store's.
     train_fold, test_fold: which folds train the head and which report the metrics.
-    max_train, max_test: optional caps on the windows read (the first ones in id order).
+    val_fold: the fold that selects hyper-parameters (None, or absent from the split: no `val`).
+    max_train, max_test: optional caps on the windows read (the first ones in id order; the
+      validation fold is capped like the test fold).
   """
   from data_pipelines import hpt_store
 
@@ -130,6 +135,9 @@ def load_task(data_dir, task: str, sensor: str, *, image_size: int | None, norm_
   kw = dict(image_size=image_size, norm_stats=norm_stats, batch_size=batch_size)
   train = read_fold(data_dir, task, sensor, train_fold, max_windows=max_train, **kw)
   test = read_fold(data_dir, task, sensor, test_fold, max_windows=max_test, **kw)
+  folds = store.manifest.get("splits", {}).get(task, {}).get("folds", {})
+  val = (read_fold(data_dir, task, sensor, val_fold, max_windows=max_test, **kw)
+         if val_fold is not None and folds.get(val_fold, {}).get("windows") else None)
   names = class_names(store.manifest, task, np.concatenate([train.y, test.y]))
   if task == "force":
     out_dim = 3
@@ -140,4 +148,4 @@ def load_task(data_dir, task: str, sensor: str, *, image_size: int | None, norm_
       raise ValueError(f"{store.path}: {task} label {top} but only {out_dim} class names {names}")
   stats = norm_stats if norm_stats is not None else store.norm_stats[sensor]
   return TaskData(sensor=sensor, task=Task(task, out_dim), train=train, test=test,
-                  class_names=names, data_dir=str(store.path), norm_stats=stats)
+                  class_names=names, data_dir=str(store.path), norm_stats=stats, val=val)

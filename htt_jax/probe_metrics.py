@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 FORCE_AXES = ("x", "y", "z")
+# The metric each task is reported and selected by, and whether lower is better.
+HEADLINE = {"classification": ("accuracy", False), "force": ("mae_3d", True), "slip": ("macro_f1", False)}
 
 
 def confusion_matrix(y_true, y_pred, num_classes: int) -> np.ndarray:

@@ -2,7 +2,9 @@
 
   linear:   pooled = mean_n T(E_i(x))_n, computed once with the frozen backbone; the features
             are standardised with the training fold's statistics and a linear head is trained
-            with mini-batch AdamW, the whole loop one jitted `lax.scan`.
+            with mini-batch AdamW, the whole loop one jitted `lax.scan`. With a weight-decay grid
+            one head is trained per value and the one with the best validation-fold metric is
+            reported on the test fold (the standard validated linear probe).
   finetune: encoder, trunk and head trained jointly (the paper's protocol, §5 "Compared
             Methods"); AdamW with warm-up + cosine decay and global-norm clipping.
 A seed fixes the batch order, the head's initialisation and (for Scratch) the backbone's random
@@ -29,6 +31,10 @@ from htt_jax.probe_data import TaskData
 from htt_jax.probe_heads import LinearHead, MLPHead, Task, task_loss
 
 BALANCE = ("none", "weights", "sampling")
+# The weight decays a linear probe selects from on the validation fold (AdamW's decoupled decay,
+# scaled by the learning rate: at lr 3e-3 over 1,000 steps, 10 shrinks an unused weight ~1e-6-fold,
+# 1e-4 not at all).
+LINEAR_WEIGHT_DECAYS = (1e-4, 1e-2, 0.1, 1.0, 10.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +48,8 @@ class ProbeConfig:
     lr: peak learning rate (linear warm-up from 0 over warmup_steps, cosine to 0).
     warmup_steps: warm-up length.
     weight_decay: AdamW decay on matrices (not biases or norms).
+    weight_decay_grid: linear only: if not empty, the weight decays to select from on the
+      validation fold; `weight_decay` is used only where the data has no validation fold.
     clip_norm: global-norm gradient clipping (0: none).
     class_balance: classification/slip only: "none" (the paper), "weights" (cross-entropy
       weighted by inverse class frequency of the training fold) or "sampling" (batches drawn
@@ -59,6 +67,7 @@ class ProbeConfig:
   lr: float = 2e-4
   warmup_steps: int = 30
   weight_decay: float = 0.05
+  weight_decay_grid: tuple[float, ...] = ()
   clip_norm: float = 1.0
   class_balance: str = "none"
   eval_batch: int = 64
@@ -71,6 +80,8 @@ class ProbeConfig:
       raise ValueError(f"class_balance must be one of {BALANCE}, got {self.class_balance!r}")
     if self.head not in ("mlp", "lp"):
       raise ValueError(f"probe head must be 'mlp' or 'lp', got {self.head!r}")
+    if any(not wd >= 0 for wd in self.weight_decay_grid):
+      raise ValueError(f"probe weight_decay_grid values must be >= 0, got {self.weight_decay_grid}")
     if self.steps < 1 or self.batch_size < 1:
       raise ValueError(f"probe steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
 
@@ -78,7 +89,7 @@ class ProbeConfig:
 def default_config(mode: str, **overrides) -> ProbeConfig:
   if mode == "linear":
     base = dict(mode="linear", steps=1000, batch_size=256, lr=3e-3, warmup_steps=50,
-                weight_decay=1e-4, clip_norm=0.0)
+                weight_decay=1e-4, weight_decay_grid=LINEAR_WEIGHT_DECAYS, clip_norm=0.0)
   else:
     base = dict(mode="finetune")
   base.update({k: v for k, v in overrides.items() if v is not None})
@@ -139,13 +150,13 @@ class Targets:
     return np.asarray(out, np.float32) * self.std + self.mean
 
 
-def metrics_of(data: TaskData, y_pred: np.ndarray) -> dict:
-  task = data.task
+def metrics_of(data: TaskData, y_pred: np.ndarray, fold: str = "test") -> dict:
+  task, y_true = data.task, getattr(data, fold).y
   if task.name == "classification":
-    return probe_metrics.classification_metrics(data.test.y, y_pred, task.out_dim)
+    return probe_metrics.classification_metrics(y_true, y_pred, task.out_dim)
   if task.name == "slip":
-    return probe_metrics.slip_metrics(data.test.y, y_pred, data.class_names)
-  return probe_metrics.force_metrics(data.test.y, y_pred)
+    return probe_metrics.slip_metrics(y_true, y_pred, data.class_names)
+  return probe_metrics.force_metrics(y_true, y_pred)
 
 
 # --- linear probe -----------------------------------------------------------------------------
@@ -177,28 +188,49 @@ def pooled_features(model: HTT, params, sensor: str, x: np.ndarray, batch: int) 
 
 
 def train_linear(data: TaskData, feats_train: np.ndarray, feats_test: np.ndarray,
-                 cfg: ProbeConfig, seed: int) -> dict:
-  """Linear head on frozen pooled features [n, D]; returns metrics, predictions and losses."""
-  task = data.task
+                 cfg: ProbeConfig, seed: int, feats_val: np.ndarray | None = None) -> dict:
+  """Linear head on frozen pooled features [n, D]; returns metrics, predictions and losses.
+
+  With `cfg.weight_decay_grid` and a validation fold, one head per weight decay; the best on
+  `feats_val` (the validation fold's features) is the one reported, with its `weight_decay` and
+  `val_metric`. Without a validation fold (`feats_val` None) `cfg.weight_decay` is used.
+  """
   t0 = time.perf_counter()
+  if not cfg.weight_decay_grid or feats_val is None:
+    run = {**_fit_linear(data, feats_train, feats_test, cfg, seed), "weight_decay": cfg.weight_decay}
+  else:
+    metric, lower = probe_metrics.HEADLINE[data.task.name]
+    n_val, best = len(feats_val), None
+    for wd in cfg.weight_decay_grid:
+      run = _fit_linear(data, feats_train, np.concatenate([feats_val, feats_test]),
+                        dataclasses.replace(cfg, weight_decay=wd, weight_decay_grid=()), seed)
+      score = metrics_of(data, run["y_pred"][:n_val], fold="val")[metric]
+      if best is None or (score < best["val_metric"] if lower else score > best["val_metric"]):
+        best = {**run, "y_pred": run["y_pred"][n_val:], "weight_decay": wd, "val_metric": score}
+    run = best
+  return {**run, "metrics": metrics_of(data, run["y_pred"]), "seconds": time.perf_counter() - t0}
+
+
+def _fit_linear(data: TaskData, feats_train: np.ndarray, feats_eval: np.ndarray, cfg: ProbeConfig,
+                seed: int) -> dict:
+  """One linear head (weight decay `cfg.weight_decay`) and its predictions for `feats_eval`."""
+  task = data.task
   mu, sd = feats_train.mean(0), feats_train.std(0) + 1e-6
-  ftr, fte = (feats_train - mu) / sd, (feats_test - mu) / sd
+  ftr, fev = (feats_train - mu) / sd, (feats_eval - mu) / sd
   targets = Targets.of(task, data.train.y)
   weights = class_weights(task, targets.y_train, cfg.class_balance)
   idx = batch_indices(task, targets.y_train, cfg, seed)
   params, losses = _linear_train_fn(task, cfg)(jnp.asarray(ftr), jnp.asarray(targets.y_train),
                                                jnp.asarray(weights), jnp.asarray(idx))
-  out = LinearHead(task.out_dim).apply({"params": params}, jnp.asarray(fte))
-  y_pred = targets.decode(task, out)
+  y_pred = targets.decode(task, LinearHead(task.out_dim).apply({"params": params}, jnp.asarray(fev)))
   losses = np.asarray(losses)
   # The same head on raw (unstandardised) features: W / sd, b - (mu / sd) W (LP-FT's start).
   w, b = np.asarray(params["linear"]["kernel"]), np.asarray(params["linear"]["bias"])
   raw_head = {"linear": {"kernel": (w / sd[:, None]).astype(np.float32),
                          "bias": (b - (mu / sd) @ w).astype(np.float32)}}
-  return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred,
+  return {"seed": seed, "y_pred": y_pred,
           "train_loss_first": float(losses[: max(1, len(losses) // 20)].mean()),
-          "train_loss_last": float(losses[-max(1, len(losses) // 20):].mean()),
-          "seconds": time.perf_counter() - t0, "head": raw_head}
+          "train_loss_last": float(losses[-max(1, len(losses) // 20):].mean()), "head": raw_head}
 
 
 # --- finetuning -------------------------------------------------------------------------------

@@ -91,30 +91,39 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
     lp_config = default_config("linear", class_balance=cfg.class_balance)
   for seed in seeds:
     params = method.params_for_seed(seed)
-    if cfg.mode == "linear" or cfg.head == "lp":
-      if feats is None or not method.fixed:
-        feats = (pooled_features(method.model, params, sensor, data.train.x, cfg.eval_batch),
-                 pooled_features(method.model, params, sensor, data.test.x, cfg.eval_batch))
-    if cfg.mode == "linear":
-      run = train_linear(data, feats[0], feats[1], cfg, seed)
-    else:
-      head = train_linear(data, feats[0], feats[1], lp_config, seed)["head"] if cfg.head == "lp" else None
+    linear_cfg = cfg if cfg.mode == "linear" else lp_config if cfg.head == "lp" else None
+    if linear_cfg is not None and (feats is None or not method.fixed):
+      folds = {"train": data.train, "test": data.test}
+      if linear_cfg.weight_decay_grid and data.val is not None:
+        folds["val"] = data.val
+      feats = {k: pooled_features(method.model, params, sensor, f.x, cfg.eval_batch)
+               for k, f in folds.items()}
+    if linear_cfg is not None:
+      run = train_linear(data, feats["train"], feats["test"], linear_cfg, seed,
+                         feats_val=feats.get("val"))
+    if cfg.mode == "finetune":
+      head = run["head"] if cfg.head == "lp" else None
       run = finetune(method.model, params, data, cfg, seed, log=None, head_params=head)
     m = run["metrics"]
     preds.append(run["y_pred"])
-    per_seed.append({"seed": seed, **m, "train_loss_first": run["train_loss_first"],
+    chosen = {"weight_decay": run["weight_decay"]} if cfg.mode == "linear" else {}
+    per_seed.append({"seed": seed, **m, **chosen, "train_loss_first": run["train_loss_first"],
                      "train_loss_last": run["train_loss_last"], "seconds": round(run["seconds"], 2)})
-    headline = {"classification": "accuracy", "force": "mae_3d", "slip": "macro_f1"}[task.name]
+    headline = probe_metrics.HEADLINE[task.name][0]
     if log:
+      how = "by val" if "val_metric" in run else "fixed"
+      wd = f", weight decay {run['weight_decay']:g} {how}" if chosen else ""
       log(f"  {method.name:>10s} {cfg.mode:8s} {sensor:8s} {task.name:14s} seed {seed}: "
           f"{headline} {m[headline]:.3f}  (loss {run['train_loss_first']:.3f} -> "
-          f"{run['train_loss_last']:.3f}, {run['seconds']:.1f} s)")
-  summary = probe_metrics.summarize([{k: v for k, v in r.items() if k != "seconds"} for r in per_seed])
+          f"{run['train_loss_last']:.3f}{wd}, {run['seconds']:.1f} s)")
+  summary = probe_metrics.summarize([{k: v for k, v in r.items() if k not in ("seconds", "weight_decay")}
+                                     for r in per_seed])
   result = {
       "method": method.name, "backbone": method.source, "task": task.name, "sensor": sensor,
       "mode": cfg.mode, "seeds": list(seeds), "config": dataclasses.asdict(cfg),
       "model": dataclasses.asdict(method.model.config),
       "data": {"dir": data.data_dir, "train_windows": len(data.train), "test_windows": len(data.test),
+               "val_windows": len(data.val) if data.val is not None else 0,
                "class_names": list(data.class_names),
                "train_class_counts": (np.bincount(data.train.y, minlength=data.task.out_dim).tolist()
                                       if task.kind == "classify" else None)},

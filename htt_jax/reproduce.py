@@ -24,7 +24,7 @@ import numpy as np
 
 from htt_jax import probe_report
 from htt_jax.adapt import AdaptConfig
-from htt_jax.probe_train import ProbeConfig
+from htt_jax.probe_train import LINEAR_WEIGHT_DECAYS, ProbeConfig
 
 SENSORS = ("xela", "tac02", "dtact9", "gsmini")  # the paper's column order
 TASKS = ("classification", "force", "slip")
@@ -54,7 +54,8 @@ class Scale:
   linear_seeds: int = 3
   finetune: ProbeConfig = ProbeConfig()
   linear: ProbeConfig = ProbeConfig(mode="linear", steps=1000, batch_size=256, lr=3e-3,
-                                    warmup_steps=50, weight_decay=1e-4, clip_norm=0.0)
+                                    warmup_steps=50, weight_decay_grid=LINEAR_WEIGHT_DECAYS,
+                                    clip_norm=0.0)
   finetune_optical: ProbeConfig | None = None
   adapt: AdaptConfig = AdaptConfig()
   unseen_sensor: str = "gelsight"
@@ -96,7 +97,7 @@ SCALES = {
         finetune=ProbeConfig(mode="finetune", steps=5, batch_size=8, lr=1e-3, warmup_steps=1,
                              head="lp"),
         linear=ProbeConfig(mode="linear", steps=20, batch_size=64, lr=3e-3, warmup_steps=2,
-                           weight_decay=1e-4, clip_norm=0.0),
+                           weight_decay_grid=(1e-4, 1.0), clip_norm=0.0),
         adapt=AdaptConfig(steps=5, batch_size=8, warmup_steps=1, log_every=5),
         unseen_episodes_per_object=2),
     "paper": Scale(
@@ -105,7 +106,7 @@ SCALES = {
         finetune=ProbeConfig(mode="finetune", steps=3000, batch_size=64, lr=1e-4, warmup_steps=300,
                              weight_decay=0.05, clip_norm=1.0, eval_batch=256),
         linear=ProbeConfig(mode="linear", steps=3000, batch_size=512, lr=3e-3, warmup_steps=100,
-                           weight_decay=1e-4, clip_norm=0.0, eval_batch=256),
+                           weight_decay_grid=LINEAR_WEIGHT_DECAYS, clip_norm=0.0, eval_batch=256),
         adapt=AdaptConfig(steps=5000, batch_size=128, lr=3e-4, warmup_steps=500)),
 }
 

@@ -86,7 +86,52 @@ def test_linear_probe_head_folds_the_standardisation_for_lp_ft():
                   train=Fold(np.zeros((64, 1)), y[:64], np.arange(64)),
                   test=Fold(np.zeros((32, 1)), y[64:], np.arange(32)), class_names=("a", "b", "c"),
                   data_dir="synthetic", norm_stats=(np.zeros(1), np.ones(1)))
-  run = train_linear(data, feats[:64], feats[64:], default_config("linear", steps=200, lr=3e-2), seed=0)
+  run = train_linear(data, feats[:64], feats[64:],
+                     default_config("linear", steps=200, lr=3e-2, weight_decay_grid=()), seed=0)
   logits = np.asarray(LinearHead(3).apply({"params": run["head"]}, feats[64:]))
   np.testing.assert_array_equal(logits.argmax(-1), run["y_pred"])
   assert run["metrics"]["accuracy"] > 80.0
+
+
+def _overfittable_task(rng, n_train=32, n_eval=300, dim=64):
+  """Binary labels from feature 0 (with 15 % label noise) among 63 noise features: a weakly
+  regularised head on 32 windows memorises noise; decay helps it."""
+  feats = rng.normal(size=(n_train + 2 * n_eval, dim)).astype(np.float32)
+  y = ((feats[:, 0] > 0) ^ (rng.random(len(feats)) < 0.15)).astype(np.int32)
+  folds = [Fold(np.zeros((n, 1)), y[a:a + n], np.arange(n))
+           for a, n in ((0, n_train), (n_train, n_eval), (n_train + n_eval, n_eval))]
+  data = TaskData(sensor="xela", task=Task("classification", 2), train=folds[0], test=folds[2],
+                  class_names=("a", "b"), data_dir="synthetic", norm_stats=(np.zeros(1), np.ones(1)),
+                  val=folds[1])
+  return data, feats[:n_train], feats[n_train:n_train + n_eval], feats[n_train + n_eval:]
+
+
+def test_linear_probe_selects_the_weight_decay_with_the_best_validation_score():
+  import dataclasses
+  from htt_jax.probe_train import train_linear
+  data, ftr, fval, fte = _overfittable_task(np.random.default_rng(3))
+  grid = (1e-4, 1.0, 30.0)
+  cfg = default_config("linear", steps=300, lr=3e-2, weight_decay_grid=grid)
+  # Each decay alone, scored on the validation fold (posed as the test fold) and on the test fold.
+  as_val = dataclasses.replace(data, test=data.val)
+  val_scores = [train_linear(as_val, ftr, fval, dataclasses.replace(cfg, weight_decay=wd,
+                                                                    weight_decay_grid=()), 0)
+                ["metrics"]["accuracy"] for wd in grid]
+  assert max(val_scores) - min(val_scores) > 2.0  # the choice matters on this task
+  best = grid[int(np.argmax(val_scores))]
+  run = train_linear(data, ftr, fte, cfg, seed=0, feats_val=fval)
+  assert run["weight_decay"] == best and run["val_metric"] == max(val_scores)
+  alone = train_linear(data, ftr, fte, dataclasses.replace(cfg, weight_decay=best, weight_decay_grid=()), 0)
+  assert run["metrics"] == alone["metrics"]
+  np.testing.assert_array_equal(run["y_pred"], alone["y_pred"])
+
+
+def test_linear_probe_without_a_validation_fold_uses_the_configured_weight_decay():
+  import dataclasses
+  from htt_jax.probe_train import train_linear
+  data, ftr, _, fte = _overfittable_task(np.random.default_rng(4))
+  cfg = default_config("linear", steps=50, weight_decay=1.0, weight_decay_grid=(1e-4, 30.0))
+  run = train_linear(dataclasses.replace(data, val=None), ftr, fte, cfg, seed=0)
+  alone = train_linear(data, ftr, fte, dataclasses.replace(cfg, weight_decay_grid=()), seed=0)
+  assert run["weight_decay"] == 1.0 and "val_metric" not in run
+  np.testing.assert_array_equal(run["y_pred"], alone["y_pred"])
