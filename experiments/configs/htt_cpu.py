@@ -18,12 +18,15 @@ def get_config(arg=None):
   c.model.decoder_depth = 1
   c.model.predictor_depth = 1
   c.batch_size = 64
-  c.total_steps = 1_000
-  c.optim.warmup_steps = 100
-  c.align_hold_steps = 100  # MAE alone first, then ramp alpha (paper's phased schedule, scaled)
-  c.align_ramp_steps = 300
+  # 450 steps: the whole main job (data generation ~3.3 min + training) fits ~10 minutes on 2
+  # cores; in a 1,000-step run of this config the optical MAE losses went 0.77 -> 0.75 (mean of
+  # both sensors) from step 450 to step 1,000 (BUILD_NOTES "CPU default config").
+  c.total_steps = 450
+  c.optim.warmup_steps = 50
+  c.align_hold_steps = 50  # MAE alone first, then ramp alpha (paper's phased schedule, scaled)
+  c.align_ramp_steps = 150
   c.data.preset = "small"
-  c.log_every = 20
-  c.checkpoint_every = 200
-  c.figure_every = 250
+  c.log_every = 25
+  c.checkpoint_every = 150
+  c.figure_every = 150
   return c
