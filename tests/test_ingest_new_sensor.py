@@ -1,47 +1,68 @@
 """The README's "Adding a new sensor", step by step, for a made-up 6x6 pressure pad at 50 Hz.
 
-1. describe the sensor in a small Python file (examples/my_sensor.py) - no library edits;
-2. write the recording spec naming each episode's log;
-3. ingest with `python -m data_pipelines.ingest --spec ... --out ... --sensor-file ...`;
-4. check the dataset (data_pipelines.validate) and get the sensor's spec back from the manifest;
-5. adapt a backbone: a new encoder/decoder for the sensor, trained with the MAE loss against
-   the frozen trunk;
-6. probe: pooled embeddings -> closed-form ridge classifier, accuracy on the test fold.
-
-experiments/probe.py does not exist yet, so step 6 is the simplest honest probe (ridge
-regression on mean-pooled embeddings, fitted on train, scored on test), and the backbone's trunk
-is freshly initialised rather than pretrained (no exported backbone exists in a unit test).
+The commands are read from the README section itself and run as a user would (each in its own
+process), with only the paths substituted and tiny step counts added as flags:
+  1. the sensor is described in examples/my_sensor.py - no library edits;
+  2. a recording spec names each episode's CSV log: unlabelled `pretrain` presses for the
+     adaptation plus labelled `classification` presses of three object shapes;
+  3. `python -m data_pipelines.ingest --spec ... --out ... --sensor-file examples/my_sensor.py`;
+  4. `python -m data_pipelines.validate DIR`;
+  5. `python -m experiments.adapt` against a backbone pretrained for a few steps (htt_tiny);
+  6. `python -m experiments.probe ... --mode linear`, whose result.json must score well above
+     chance: the shapes press different cells, so a working pipeline separates them.
+If the README's commands stop working as written, this test fails.
 """
 
+import json
+import math
+import os
 import pathlib
+import re
+import shlex
 import subprocess
 import sys
 
-import jax
 import numpy as np
-import optax
 import pytest
 import yaml
 
-from data_pipelines import hpt_store, pipeline, validate
-from htt_jax import model as model_lib
-from htt_jax import sensors, train_step
+from data_pipelines import hpt_store
+from htt_jax import sensors
+from tests import pretrain_runner
+from tests.test_pretrain import RUN as PRETRAIN_RUN  # same program as test_pretrain: one compile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OBJECTS = ("point_probe", "edge", "disc")
+LABELLED, UNLABELLED, WINDOWS_PER_EPISODE = 48, 12, 6  # last quarter of the labelled: test fold
+ADAPT_STEPS = 30
+TINY_FLAGS = {  # step counts only: the README's flags are kept as they are
+    "experiments.adapt": ["--steps", str(ADAPT_STEPS), "--batch_size", "16"],
+    "experiments.probe": ["--seeds", "1", "--steps", "150"],
+}
 
 
 @pytest.fixture(autouse=True)
 def _restore_registry():
-  """Sensors a spec registers stay out of other tests' registry."""
+  """Sensors registered while reading the outputs stay out of other tests' registry."""
   saved = dict(sensors._REGISTRY)
   yield
   sensors._REGISTRY.clear()
   sensors._REGISTRY.update(saved)
 
 
+def readme_commands() -> list[list[str]]:
+  """The `python -m ...` commands of the README's "Adding a new sensor" section, in order."""
+  text = (ROOT / "README.md").read_text()
+  section = text.split("## Adding a new sensor", 1)[1].split("\n## ", 1)[0]
+  return [shlex.split(c) for c in re.findall(r"(?:^|`)\s*(python -m [^`\n]+)", section, re.M)]
+
+
 def _pressure_episode(rng, shape: str, seconds=1.6, rate=50.0):
-  """(times [N] s on the pad's own clock, pressure [N, 36] kPa): lead-in, press, hold."""
+  """(times [N] s on the pad's own clock, pressure [N, 36] kPa): lead-in, press, hold.
+
+  The shape sets which cells carry the load (a spot, a bar, a wide disc); the centre, force and
+  per-cell baseline vary per episode, so only the pattern tells the classes apart.
+  """
   n = int(seconds * rate)
   t = (np.arange(n) + 0.5) / rate
   yy, xx = np.mgrid[:6, :6].astype(float)
@@ -60,19 +81,26 @@ def _pressure_episode(rng, shape: str, seconds=1.6, rate=50.0):
   return times, pressure.astype(np.float32)
 
 
-def _record(folder: pathlib.Path) -> pathlib.Path:
-  """Step 2: raw CSV logs and the recording spec."""
+def record(folder: pathlib.Path) -> pathlib.Path:
+  """Step 2: raw CSV logs and the recording spec.
+
+  12 test episodes, not fewer: windows of one episode are alike, so with only a handful of test
+  episodes a probe on shape-blind data can land near 80 % by luck (seen with 6).
+  """
   rng = np.random.default_rng(0)
   episodes = []
-  for k in range(24):
+  for k in range(LABELLED + UNLABELLED):
     shape = OBJECTS[k % 3]
     times, pressure = _pressure_episode(rng, shape)
     name = f"pad_{k:03d}.csv"
     np.savetxt(folder / name, np.c_[times, pressure], fmt="%.9g", delimiter=",", comments="",
                header=",".join(["t"] + [f"p{r}{c}" for r in range(6) for c in range(6)]))
-    episodes.append({"id": f"pad/{k:03d}", "object_name": shape, "object_id": k % 3, "motion": "press",
-                     "fold": "test" if k >= 18 else "train",
-                     "sensors": {"press6": {"csv": name, "time_offset_s": -5000.0}}})
+    source = {"press6": {"csv": name, "time_offset_s": -5000.0}}
+    if k < LABELLED:
+      episodes.append({"id": f"pad/{k:03d}", "object_name": shape, "object_id": k % 3, "motion": "press",
+                       "fold": "test" if k >= LABELLED * 3 // 4 else "train", "sensors": source})
+    else:
+      episodes.append({"id": f"pad/{k:03d}", "split": "pretrain", "motion": "press", "sensors": source})
   spec = {"name": "press6_demo",
           "defaults": {"split": "classification", "reference": {"first_frames": 2},
                        "window_stride_s": 0.2, "window_offset_s": 0.4},
@@ -82,74 +110,53 @@ def _record(folder: pathlib.Path) -> pathlib.Path:
   return path
 
 
-def _windows(out, fold):
-  ds = pipeline.task_dataset(out, split="classification", fold=fold, sensor="press6", batch_size=256,
-                             image_size=None, seed=0, shuffle=False, repeat=False)
-  batches = list(ds)
-  return (np.concatenate([b["x"] for b in batches]), np.concatenate([b["object_id"] for b in batches]))
+def as_run(cmd: list[str], paths: dict[str, str]) -> list[str]:
+  """A README command with its example paths replaced by `paths` and the tiny step flags added."""
+  unknown = [a for a in cmd[3:] if "/" in a and not a.startswith("examples/") and a not in paths]
+  assert not unknown, f"README path(s) {unknown} not mapped in the test: {shlex.join(cmd)}"
+  return [sys.executable, "-m", cmd[2], *[paths.get(a, a) for a in cmd[3:]], *TINY_FLAGS.get(cmd[2], [])]
 
 
-def _ridge_accuracy(f_train, y_train, f_test, y_test, lam=1e-2):
-  mu, sd = f_train.mean(0), f_train.std(0) + 1e-6
-  a, b = (f_train - mu) / sd, (f_test - mu) / sd
-  a, b = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
-  onehot = np.eye(y_train.max() + 1)[y_train]
-  w = np.linalg.solve(a.T @ a + lam * len(a) * np.eye(a.shape[1]), a.T @ onehot)
-  return float(np.mean(np.argmax(b @ w, 1) == y_test))
+@pytest.fixture(scope="module")
+def pretrained_backbone(tiny_dataset, tmp_path_factory):
+  """A few htt_tiny pretraining steps on the simulator's tiny preset: workdir/backbone."""
+  workdir = tmp_path_factory.mktemp("press6_pretrain")
+  pretrain_runner.run(pretrain_runner.tiny_args(workdir, tiny_dataset, *PRETRAIN_RUN))
+  return workdir / "backbone"
 
 
-def test_adding_a_made_up_pressure_pad_ends_with_a_probe_score(tmp_path):
-  # 1. The sensor file lives in examples/; ingestion runs it, the library is untouched.
-  sensor_file = ROOT / "examples" / "my_sensor.py"
-  assert "press6" not in sensors.names() or sensors.get("press6").rate_hz == 50.0
-  # 2-3. Record and ingest through the command line, exactly as a user would.
-  spec = _record(tmp_path)
-  out = tmp_path / "press6_ds"
-  run = subprocess.run([sys.executable, "-m", "data_pipelines.ingest", "--spec", str(spec), "--out", str(out),
-                        "--sensor-file", str(sensor_file), "--quiet"], cwd=ROOT, capture_output=True, text=True)
-  assert run.returncode == 0, run.stderr
-  assert "dropped as not aligned" in run.stderr
-  # 4. The dataset validates, and carries the sensor's spec: register it from the manifest.
-  assert [p for p in validate.validate(out) if p.error] == []
-  ds = hpt_store.open_dataset(out)
-  spec_from_data = ds.sensor_specs["press6"]
-  assert (spec_from_data.rate_hz, spec_from_data.frame_shape, spec_from_data.frames_per_window) == (50.0, (36,), 10)
-  sensors.register(spec_from_data)
-  x_train, y_train = _windows(out, "train")
-  x_test, y_test = _windows(out, "test")
-  assert x_train.shape[1:] == (10, 36) and len(x_train) == 18 * 6 and len(x_test) == 6 * 6
-  # 5. Adapt: new press6 encoder + decoder, MAE loss, trunk frozen (only their grads are applied).
-  cfg = model_lib.ModelConfig(dim=48, num_heads=3, mlp_ratio=2.0, taxel_encoder_depth=1, trunk_depth=1,
-                              decoder_depth=1, image_size=32)
-  htt = model_lib.HTT.create(cfg, ["press6"])
-  params = jax.jit(lambda key: htt.init(key))(jax.random.key(0))
-  trunk = params["trunk"]
-  new = {"encoder": params["encoders"]["press6"], "decoder": params["decoders"]["press6"]}
-
-  def loss_fn(new, x, rng):
-    full = {"encoders": {"press6": new["encoder"]}, "decoders": {"press6": new["decoder"]}, "trunk": trunk}
-    return train_step.mae_losses(htt, full, {"press6": x}, rng)["press6"]
-
-  tx = optax.adam(3e-3)
-  opt = tx.init(new)
-
-  @jax.jit
-  def step(new, opt, x, rng):
-    loss, grads = jax.value_and_grad(loss_fn)(new, x, rng)
-    updates, opt = tx.update(grads, opt, new)
-    return optax.apply_updates(new, updates), opt, loss
-
-  eval_loss = jax.jit(loss_fn)
-  before = float(eval_loss(new, x_train, jax.random.key(123)))
-  for i in range(60):
-    new, opt, _ = step(new, opt, x_train, jax.random.key(i))
-  after = float(eval_loss(new, x_train, jax.random.key(123)))
-  assert after < 0.8 * before, (before, after)
-  # 6. Probe: mean-pooled T(E(x)) -> ridge classifier; 3 objects, chance is 1/3.
-  adapted = {"encoders": {"press6": new["encoder"]}, "trunk": trunk}
-  pooled = np.asarray(jax.jit(lambda x: model_lib.embed(htt, adapted, "press6", x).mean(axis=1))(
-      np.concatenate([x_train, x_test])))
-  accuracy = _ridge_accuracy(pooled[:len(x_train)], y_train, pooled[len(x_train):], y_test)
-  print(f"press6 probe: MAE loss {before:.3f} -> {after:.3f}, ridge top-1 {accuracy:.3f} "
-        f"({len(y_test)} test windows)")
-  assert accuracy >= 0.8
+def test_readme_walk_through_for_a_made_up_pressure_pad_ends_with_a_probe_score(pretrained_backbone,
+                                                                                  tmp_path):
+  commands = readme_commands()
+  assert [c[2] for c in commands] == ["data_pipelines.ingest", "data_pipelines.validate",
+                                      "experiments.adapt", "experiments.probe"]
+  assert (ROOT / "examples" / "my_sensor.py").is_file()  # step 1: the README's sensor file
+  paths = {"recording.yaml": str(record(tmp_path)), "data/press6": str(tmp_path / "press6"),
+           "runs/htt_cpu/backbone": str(pretrained_backbone),
+           "runs/adapt_press6": str(tmp_path / "adapt_press6"),
+           "results/probe_press6": str(tmp_path / "probe_press6")}
+  env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+  for cmd in commands:
+    run = subprocess.run(as_run(cmd, paths), cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, f"{shlex.join(cmd)}\n{run.stdout[-3000:]}\n{run.stderr[-6000:]}"
+    if cmd[2] == "data_pipelines.ingest":
+      assert "dropped as not aligned" in run.stderr
+  # 3-4: the store holds the sensor's spec as my_sensor.py described it.
+  spec = hpt_store.open_dataset(paths["data/press6"]).sensor_specs["press6"]
+  assert (spec.rate_hz, spec.frame_shape, spec.frames_per_window) == (50.0, (36,), 10)
+  # 5: the adapted backbone has a press6 encoder, trained for the steps asked.
+  adapted = json.loads((tmp_path / "adapt_press6" / "backbone.json").read_text())
+  assert "press6" in [s["name"] for s in adapted["sensors"]]
+  curve = json.loads((tmp_path / "adapt_press6" / "adaptation" / "metrics.json").read_text())["curve"]
+  assert curve[-1]["step"] == ADAPT_STEPS and math.isfinite(curve[-1]["mae"]), curve
+  # 6: the probe's score: a valid top-1 accuracy (%), far above chance (33 %) on 3 learnable shapes.
+  result = json.loads((tmp_path / "probe_press6" / "result.json").read_text())
+  assert (result["sensor"], result["task"], result["mode"]) == ("press6", "classification", "linear")
+  assert (result["data"]["train_windows"], result["data"]["test_windows"]) == (
+      LABELLED * 3 // 4 * WINDOWS_PER_EPISODE, LABELLED // 4 * WINDOWS_PER_EPISODE)
+  accuracy = result["summary"]["accuracy"]["mean"]
+  print(f"press6: adapt MAE {curve[-1]['mae']:.3f} at step {ADAPT_STEPS}, "
+        f"linear probe top-1 {accuracy:.1f} % on {result['data']['test_windows']} test windows")
+  assert math.isfinite(accuracy) and 0.0 <= accuracy <= 100.0
+  assert accuracy >= 80.0
