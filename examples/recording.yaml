@@ -2,6 +2,7 @@
 # Every key below is optional unless marked "required". Relative paths resolve against `root`
 # (itself relative to this file). Unknown keys are errors, so typos do not pass silently.
 
+# version: 1                    # accepted and ignored (room for a future spec format)
 name: rig_a_2025_03_14          # provenance, and the name of the shard this recording becomes
 root: rig_a_2025_03_14          # folder holding the files named below
 sensor_files: [my_sensor.py]    # Python files that call htt_jax.sensors.register (relative to this file)
@@ -20,6 +21,7 @@ defaults:                       # apply to every episode unless it sets the key 
   window_stride_s: 0.2          # windows every 0.2 s (whole periods of the slowest sensor)
   window_offset_s: 0.0          # first window this long after the slowest sensor's first tick
   # tolerance_s: 0.004          # max |sample time - nominal tick|; default half a period
+  # time_offset_s: 0.0          # added to every source's clock (a source's own value wins)
 
 episodes:                       # required, one entry per episode
   - id: grasp_0000              # required, unique
@@ -40,6 +42,8 @@ episodes:                       # required, one entry per episode
                   x6, y6, z6, x7, y7, z7, x8, y8, z8, x9, y9, z9, x10, y10, z10, x11, y11, z11,
                   x12, y12, z12, x13, y13, z13, x14, y14, z14, x15, y15, z15]   # channel order
         time_offset_s: -1710412800.0
+        # grid_origin_s: 0.0                     # a nominal tick's episode time; default: estimated
+    # window_starts_s: [0.4, 0.8]               # explicit window starts instead of the stride
 
   - id: slip_0000
     split: slip
@@ -55,6 +59,7 @@ episodes:                       # required, one entry per episode
       csv: slip_0000/ft.csv
       columns: [fx, fy, fz, tx, ty, tz]
       rate_hz: 500                               # optional: select samples onto a 500 Hz grid
+      # slip_column: slip                        # with `slip: column`: the log's own labels
     slip: derive                                 # derive (paper's Page CUSUM) | column | none
 
   - id: press6_0000
