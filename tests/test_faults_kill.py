@@ -107,10 +107,13 @@ def _resumed_step(log_text: str) -> int | None | str:
 
 @pytest.fixture(scope="module")
 def reference(tiny_dataset, tmp_path_factory):
-  """(workdir, seconds to its first step) of the uninterrupted run."""
+  """(workdir, seconds to its first step) of the uninterrupted run.
+
+  It saves only its final step: what is compared (final state, every step's loss) does not
+  depend on checkpoint_every, and 23 asynchronous saves fewer are a good part of its CPU time."""
   ref = tmp_path_factory.mktemp("reference") / "run"
   with open(ref.parent / "reference.log", "w") as log:
-    proc = _start(_args(ref, tiny_dataset), log)
+    proc = _start(_args(ref, tiny_dataset, every=STEPS), log)
     t0 = time.monotonic()
     _wait(proc, lambda: _lines(ref / "metrics.jsonl") > 0, "the first step")
     startup_s = time.monotonic() - t0
