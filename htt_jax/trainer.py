@@ -80,7 +80,13 @@ def _barrier(name: str) -> None:
 
 
 class _StopFlag:
-  """Ctrl-C / SIGTERM ask the loop to checkpoint and exit after the current step."""
+  """Ctrl-C / SIGTERM ask the loop to checkpoint and exit after the current step.
+
+  `should_stop(boundary)` is the loop's one read of the flag per step. One process stops
+  at the step where it reads the flag. Several processes must stop (and save: a collective) at
+  the same step, so at each log/checkpoint boundary they exchange their flags and all stop if
+  any was asked to: a signal to one process (or to each at different moments) stops them all.
+  """
 
   def __init__(self):
     self.requested = False
@@ -95,11 +101,26 @@ class _StopFlag:
     if self.requested:  # second Ctrl-C: give up at once
       raise KeyboardInterrupt
     self.requested = True
-    log(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step, then exiting")
+    if jax.process_count() == 1:
+      log(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step, then exiting")
+    else:  # said by the process that got it: the others learn it at the next log step
+      print(f"\nprocess {jax.process_index()}: {signal.Signals(signum).name}: all processes save a "
+            f"checkpoint at the next log or checkpoint step, then exit", flush=True)
 
   def __exit__(self, *exc):
     for sig, handler in self._previous.items():
       signal.signal(sig, handler)
+
+  def should_stop(self, boundary: bool) -> bool:
+    """Whether to save and stop after this step; collective when there are several processes
+    (every process calls it with the same `boundary`)."""
+    if jax.process_count() == 1:
+      return self.requested
+    if not boundary:
+      return False
+    from jax.experimental import multihost_utils
+    flags = multihost_utils.process_allgather(np.array([self.requested], dtype=np.int32))
+    return bool(np.any(flags))
 
 
 def _progress_line(step, total, rate, m) -> str:
@@ -207,8 +228,9 @@ def train(cfg, workdir) -> dict:
         pending.append((step, metrics))
         # Read the flag once per step: its handler runs whenever the main thread wakes up (often
         # right after the blocking flush below), and a stop must not skip the save it promises.
-        stopping = stop.requested
-        save = step % cfg.checkpoint_every == 0 or step == cfg.total_steps or stopping
+        scheduled = step % cfg.checkpoint_every == 0 or step == cfg.total_steps
+        stopping = stop.should_stop(scheduled or step % cfg.log_every == 0)
+        save = scheduled or stopping
         if save or step % cfg.log_every == 0:
           flush(step)
         if save:
