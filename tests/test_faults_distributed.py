@@ -2,13 +2,14 @@
 
 Two processes pretrain over loopback (jax.distributed, gloo collectives).
 
-Kill: one of them SIGKILLs itself right after step 3 (the checkpoint of step 2 is complete; the
-next collective is step 4's). The survivor must exit on its own, non-zero, with this program's
+Kill: one of them SIGKILLs itself right after step 1, with no checkpoint save in flight (the next
+collective is step 2's all-reduce). The survivor must exit on its own, non-zero, with this program's
 message saying what to do, within a bound far below jax's own timeouts (the run's
 `--heartbeat_timeout_s` and the 300 s shutdown barrier): without the survivor's immediate exit in
-experiments/pretrain.py it waits in jax.distributed's shutdown barrier until a timeout. The
-complete checkpoint stays on disk for the restart. (A peer lost while the survivor waits in a
-checkpoint's cross-process barrier is noticed only by jax's heartbeat: not tested here.)
+experiments/pretrain.py it waits in jax.distributed's shutdown barrier until a timeout. (A peer
+lost while the survivor waits in a checkpoint's cross-process barrier, e.g. orbax's save
+finalize, is noticed only by jax's heartbeat: a known gap, not tested here; resuming from the
+checkpoints of killed runs is tested in test_faults_kill.py and test_pretrain.py.)
 
 SIGTERM: only one process is signalled. Both must stop and save at the same step (a save is a
 collective: stopping at different steps deadlocks), exit 0, and a restart must resume from that
@@ -113,16 +114,15 @@ def _args(workdir, data, *extra):
 
 @pytest.mark.parametrize("victim", [1, 0], ids=["kill_process_1", "kill_coordinator"])
 def test_a_killed_process_ends_the_other_with_a_clear_error(tiny_dataset, tmp_path, victim):
-  procs, logs = _start_two(_args(tmp_path, tiny_dataset, "--config.checkpoint_every=2"), tmp_path,
-                           "process", signal_at=f"{victim}:3:SIGKILL",
-                           signal_after=tmp_path / "checkpoints" / "2" / "_CHECKPOINT_METADATA")
+  procs, logs = _start_two(_args(tmp_path, tiny_dataset, f"--config.checkpoint_every={STEPS}"),
+                           tmp_path, "process", signal_at=f"{victim}:1:SIGKILL")
   survivor = procs[1 - victim]
   took = None
   try:
     try:
       procs[victim].wait(timeout=900)
     except subprocess.TimeoutExpired:
-      raise AssertionError(f"process {victim} did not reach step 3 within 900 s") from None
+      raise AssertionError(f"process {victim} did not reach step 1 within 900 s") from None
     killed_at = time.monotonic()
     assert procs[victim].returncode == -signal.SIGKILL, procs[victim].returncode
     try:
@@ -139,8 +139,6 @@ def test_a_killed_process_ends_the_other_with_a_clear_error(tiny_dataset, tmp_pa
   # This program's message (not jax's abort after its timeouts): what happened and what to do.
   assert f"process {1 - victim} of 2: training stopped" in out, out[-3000:]
   assert "restart all 2 processes" in out, out[-3000:]
-  # Work is not lost: step 2's checkpoint is complete, ready for the restart.
-  assert (tmp_path / "checkpoints" / "2" / "_CHECKPOINT_METADATA").is_file()
 
 
 def _run_two(args, logdir, tag, **kw) -> list[str]:
