@@ -112,7 +112,7 @@ def check_all(results, sensors, meta) -> list[dict]:
   claims.append(_claim(
       "A1.1", "Appendix, Table A1", "Normal force is consistently the harder axis across all sensors "
       "and methods.", "finetuned normal (z) MAE > shear (mean of x, y) MAE for every sensor and method",
-      [Comparison(f"{SENSOR_NAMES.get(s, s)} {m} normal vs shear",
+      [Comparison(f"{SENSOR_NAMES.get(s, s)} {m} shear vs normal MAE",
                   stat(R, ft, m, s, "force", "mae_shear"), stat(R, ft, m, s, "force", "mae_normal"),
                   "mae_3d") for s in sensors for m in ("Scratch", "MAE", "HTT")]))
   claims.append(_scratch_collapse(R, sensors))
