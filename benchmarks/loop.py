@@ -11,11 +11,14 @@ of the jitted step. The trainer blocks on the metrics every `log_every` steps, s
 after such a flush starts once every earlier step has finished: the time between two such
 calls is the exact loop time of the steps between them. Loop time is taken from the first
 flush after `--skip` steps to the last flush before the end (compilation and start-up are
-reported apart).
+reported apart; the startup figure includes the bare-step timing before the run).
 
-The same compiled step is then timed alone, back to back on a batch of the same shapes, in both
-alpha phases, and the pure-step time of the loop's own mix of phases is compared with the loop:
-  loop_efficiency = pure step time of the window's steps / loop time of the window.
+The same compiled step is timed alone before and after the run, back to back on a batch of the
+same shapes, in both alpha phases, and the pure-step time of the loop's own mix of phases is compared with the loop:
+  loop_efficiency = pure step time of the window's steps / loop time of the window,
+in wall time and in process CPU time (all threads, the data threads included; on a CPU shared
+with other jobs the CPU-time figure is the steadier one). Every log period is also reported on
+its own, marked when it holds a checkpoint save or a figure.
 
 Data: `--data_root`, else the cached simulated `small` set (~/.cache/htt_jax/hpt-sim-small-seed0)
 if it exists, else a `tiny` set simulated into a temporary folder (the benchmark never generates
@@ -26,7 +29,6 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -37,13 +39,14 @@ from ml_collections import config_flags
 
 
 class _TimedStep:
-  """Wraps the jitted step; records the wall time of every call (dispatch)."""
+  """Wraps the jitted step; records the wall and process CPU time of every call (dispatch)."""
 
   def __init__(self, fn):
-    self.fn, self.calls = fn, []
+    self.fn, self.calls, self.cpu = fn, [], []
 
   def __call__(self, *args):
     self.calls.append(time.perf_counter())
+    self.cpu.append(time.process_time())
     return self.fn(*args)
 
 
@@ -61,8 +64,9 @@ def pick_data_root(cfg, data_root: str, tmp: str) -> tuple[str, str]:
   return str(root), "tiny (small is not cached; generated here)"
 
 
-def pure_step_times(captured, cfg, repeats: int = 12) -> dict[str, float]:
-  """Seconds per step of the trainer's compiled step alone, back to back, per alpha phase."""
+def pure_step_times(captured, cfg, repeats: int = 20) -> dict[str, dict[str, float]]:
+  """Wall and CPU seconds per step of the trainer's compiled step alone, back to back, per
+  alpha phase: {"wall": {phase: s}, "cpu": {phase: s}}."""
   import jax
   import numpy as np
 
@@ -71,7 +75,7 @@ def pure_step_times(captured, cfg, repeats: int = 12) -> dict[str, float]:
   from htt_jax.synthetic_batch import synthetic_batch
 
   model, mesh, abstract, init_fn, step_fn = captured
-  out = {}
+  out = {"wall": {}, "cpu": {}}
   with jax.set_mesh(mesh):
     batch = sharding.global_batch(mesh, synthetic_batch(model, cfg.batch_size))
     key = jax.random.key(cfg.seed)
@@ -85,11 +89,12 @@ def pure_step_times(captured, cfg, repeats: int = 12) -> dict[str, float]:
       for _ in range(2):
         state, metrics = run(state)
       jax.block_until_ready(state)
-      t0 = time.perf_counter()
+      t0, c0 = time.perf_counter(), time.process_time()
       for _ in range(repeats):
         state, metrics = run(state)
       jax.block_until_ready((state, metrics))
-      out[phase] = (time.perf_counter() - t0) / repeats
+      out["wall"][phase] = (time.perf_counter() - t0) / repeats
+      out["cpu"][phase] = (time.process_time() - c0) / repeats
   return out
 
 
@@ -104,7 +109,7 @@ def measure(cfg, *, steps: int, skip: int, data_root: str = "", workdir: str = "
                      f"({cfg.log_every} steps each)")
   cfg.total_steps = steps
   cfg.export_backbone = False  # a one-time cost after the last step, outside the window
-  captured, stamps = [], []
+  captured, stamps, pure_before = [], [], []
   real_build = trainer.build
 
   def build(c):
@@ -112,6 +117,7 @@ def measure(cfg, *, steps: int, skip: int, data_root: str = "", workdir: str = "
     timed = _TimedStep(step_fn)
     captured.extend([model, mesh, abstract, init_fn, step_fn])
     stamps.append(timed)
+    pure_before.append(pure_step_times(captured, c))  # compiles the step the trainer will use
     return model, tx, mesh, abstract, init_fn, timed
 
   with tempfile.TemporaryDirectory(prefix="htt-loop-") as tmp:
@@ -124,31 +130,53 @@ def measure(cfg, *, steps: int, skip: int, data_root: str = "", workdir: str = "
     finally:
       trainer.build = real_build
     t_end = time.perf_counter()
-    calls = stamps[0].calls
+    calls, cpu = stamps[0].calls, stamps[0].cpu
     # calls[s] is the dispatch of step s + 1; after a flush at step s it waits for every step <= s.
     flushes = [s for s in range(cfg.log_every, steps, cfg.log_every) if s >= skip]
     first, last = flushes[0], flushes[-1]
-    loop_s = calls[last] - calls[first]
-    pure = pure_step_times(captured, cfg)
-  alphas = [float(schedules.align_weight(s, weight_max=cfg.align_weight_max,
-                                         hold_steps=cfg.align_hold_steps,
-                                         ramp_steps=cfg.align_ramp_steps)) for s in range(first, last)]
-  n_align = sum(a > 0 for a in alphas)
-  n_mae = len(alphas) - n_align
-  pure_s = n_mae * pure["mae"] + n_align * pure["align"]
+    after = pure_step_times(captured, cfg)
+  # The bare step is timed before and after the run; their mean is the reference.
+  pure = {kind: {ph: (pure_before[0][kind][ph] + after[kind][ph]) / 2 for ph in after[kind]}
+          for kind in after}
+
+  def alpha_positive(s):
+    return float(schedules.align_weight(s, weight_max=cfg.align_weight_max,
+                                        hold_steps=cfg.align_hold_steps,
+                                        ramp_steps=cfg.align_ramp_steps)) > 0
+
+  def pure_time(a, b, kind):  # the bare step's time for steps a+1..b (step indices a..b-1)
+    return sum(pure[kind]["align" if alpha_positive(s) else "mae"] for s in range(a, b))
+
+  windows = []
+  for a, b in zip(flushes[:-1], flushes[1:]):
+    events = [e for e, every in (("checkpoint", cfg.checkpoint_every), ("figure", cfg.figure_every))
+              if every and any(s % every == 0 for s in range(a + 1, b + 1))]
+    windows.append({"steps": [a, b], "events": events, "loop_s": calls[b] - calls[a],
+                    "loop_cpu_s": cpu[b] - cpu[a], "pure_s": pure_time(a, b, "wall"),
+                    "pure_cpu_s": pure_time(a, b, "cpu")})
+  loop_s, loop_cpu = calls[last] - calls[first], cpu[last] - cpu[first]
+  pure_s, pure_cpu = pure_time(first, last, "wall"), pure_time(first, last, "cpu")
+  plain = [w for w in windows if not w["events"]]
   window = last - first
+  n_align = sum(alpha_positive(s) for s in range(first, last))
   return {
       "batch_size": cfg.batch_size, "data": root, "data_source": how,
-      "window_steps": [first, last], "window_phases": {"mae": n_mae, "align": n_align},
+      "window_steps": [first, last], "window_phases": {"mae": window - n_align, "align": n_align},
       "checkpoint_every": cfg.checkpoint_every, "log_every": cfg.log_every,
       "figure_every": cfg.figure_every,
       "loop_s_per_step": loop_s / window, "loop_samples_per_s": cfg.batch_size * window / loop_s,
-      "pure_step_s": pure, "pure_s_per_step_mix": pure_s / window,
-      "pure_samples_per_s_mix": cfg.batch_size * window / pure_s,
+      "pure_step_s": pure["wall"], "pure_step_cpu_s": pure["cpu"],
+      "pure_step_before_after": [pure_before[0], after],
+      "pure_s_per_step_mix": pure_s / window, "pure_samples_per_s_mix": cfg.batch_size * window / pure_s,
       "loop_efficiency": pure_s / loop_s, "loop_overhead_frac": 1.0 - pure_s / loop_s,
+      "loop_efficiency_cpu_time": pure_cpu / loop_cpu,
+      "plain_windows_efficiency": sum(w["pure_s"] for w in plain) / sum(w["loop_s"] for w in plain),
+      "plain_windows_efficiency_cpu_time": (sum(w["pure_cpu_s"] for w in plain)
+                                            / sum(w["loop_cpu_s"] for w in plain)),
+      "event_windows_extra_s": {"+".join(w["events"]): w["loop_s"] - w["pure_s"] for w in windows
+                                if w["events"]},
+      "windows": windows,
       "startup_to_first_step_s": calls[0] - t_start, "train_total_s": t_end - t_start,
-      "per_step_dispatch_s_median": statistics.median(
-          b - a for a, b in zip(calls[first:last], calls[first + 1:last + 1])),
       "devices": jax.device_count(),
   }
 
