@@ -174,6 +174,13 @@ def pretrain(scale: Scale, data_dir, out: Path, log, clock: Clock) -> dict[str, 
   return paths
 
 
+def made_with(result: dict, cfg: ProbeConfig, seeds: list[int]) -> bool:
+  """Whether a saved probe result (read back from JSON) was made with `cfg` and `seeds`; the
+  config is compared as JSON, where tuples become lists."""
+  return (result["config"] == json.loads(json.dumps(dataclasses.asdict(cfg)))
+          and result["seeds"] == list(seeds))
+
+
 def _result_path(out: Path, mode: str, method: str, sensor: str, task: str) -> Path:
   return out / "probes" / mode / method / sensor / task / "result.json"
 
@@ -196,8 +203,7 @@ class ProbeRunner:
     self.done += 1
     cfg = self.scale.probe_config(mode, method.model.spec(sensor).is_optical)
     result = json.loads(path.read_text()) if path.is_file() else None
-    if result is not None and (result["config"] != dataclasses.asdict(cfg)
-                               or result["seeds"] != self.seeds(mode)):
+    if result is not None and not made_with(result, cfg, self.seeds(mode)):
       self.log(f"  {path}: made with another probe configuration; running it again")
       result = None
     if result is None:

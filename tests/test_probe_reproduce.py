@@ -91,3 +91,18 @@ def test_comparison_direction_for_errors():
   assert c.wins and c.robust and c.margin == pytest.approx(0.2)
   c = reproduce_claims.Comparison("x", (60.0, 5.0), (58.0, 1.0), "accuracy")
   assert c.wins and not c.robust
+
+
+def test_a_saved_probe_result_is_recognised_after_its_json_round_trip():
+  """Resuming must reuse a probe made with the same config (tuples come back from JSON as
+  lists) and redo one made with another config or other seeds."""
+  import dataclasses
+  import json
+
+  from htt_jax.reproduce import SCALES, made_with
+  cfg = SCALES["cpu"].linear
+  assert cfg.weight_decay_grid  # a tuple field, the case that broke resuming
+  saved = json.loads(json.dumps({"config": dataclasses.asdict(cfg), "seeds": [0, 1, 2]}))
+  assert made_with(saved, cfg, [0, 1, 2])
+  assert not made_with(saved, cfg, [0, 1])
+  assert not made_with(saved, dataclasses.replace(cfg, steps=cfg.steps + 1), [0, 1, 2])
