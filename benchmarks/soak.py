@@ -47,38 +47,34 @@ RESULTS = REPO / "benchmarks" / "results"
 DEFAULT_DATA = Path("~/.cache/htt_jax/hpt-sim-small-seed0").expanduser()
 
 
-def rss_bytes(pid: int) -> int:
-  """Resident memory of `pid` and all its descendants (bytes; 0 once it has exited)."""
-  total, todo = 0, [pid]
+def _process_tree_files(pid: int, name: str):
+  """Yields the text of /proc/<p>/<name> for `pid` and each live descendant (depth first)."""
+  todo = [pid]
   while todo:
     p = todo.pop()
     try:
-      with open(f"/proc/{p}/status") as f:
-        for line in f:
-          if line.startswith("VmRSS:"):
-            total += int(line.split()[1]) * 1024
+      with open(f"/proc/{p}/{name}") as f:
+        yield f.read()
       for task in os.listdir(f"/proc/{p}/task"):
         with open(f"/proc/{p}/task/{task}/children") as f:
           todo += [int(c) for c in f.read().split()]
     except (FileNotFoundError, ProcessLookupError):
       continue
-  return total
+
+
+def rss_bytes(pid: int) -> int:
+  """Resident memory of `pid` and all its descendants (bytes; 0 once it has exited)."""
+  return sum(int(line.split()[1]) * 1024 for text in _process_tree_files(pid, "status")
+             for line in text.splitlines() if line.startswith("VmRSS:"))
 
 
 def cpu_seconds(pid: int) -> float:
   """User + system CPU time of `pid` and its live descendants (s), from /proc/<pid>/stat."""
-  total, todo, tick = 0.0, [pid], os.sysconf("SC_CLK_TCK")
-  while todo:
-    p = todo.pop()
-    try:
-      with open(f"/proc/{p}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-      total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
-      for task in os.listdir(f"/proc/{p}/task"):
-        with open(f"/proc/{p}/task/{task}/children") as f:
-          todo += [int(c) for c in f.read().split()]
-    except (FileNotFoundError, ProcessLookupError):
-      continue
+  tick = os.sysconf("SC_CLK_TCK")
+  total = 0.0
+  for text in _process_tree_files(pid, "stat"):
+    fields = text.rsplit(")", 1)[1].split()
+    total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
   return total
 
 
