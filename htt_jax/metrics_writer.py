@@ -9,8 +9,9 @@ file holds one record per step, each from the run that produced the final state.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from htt_jax.probe_report import write_text_atomic
 
 
 class MetricsWriter:
@@ -71,11 +72,8 @@ def _truncate_after(path: Path, step: int) -> None:
   text = path.read_text()
   kept = [line for rec, line in _records(path, text) if rec["step"] <= step]
   new = "".join(line + "\n" for line in kept)
-  if new == text:
-    return
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(new)
-  os.replace(tmp, path)
+  if new != text:
+    write_text_atomic(path, new)
 
 
 def read_metrics(workdir) -> list[dict]:
