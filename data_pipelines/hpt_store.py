@@ -379,7 +379,6 @@ def write_shard(dataset_dir, shard_name: str, episodes: Iterable[Episode]) -> di
   final = shards_dir / shard_name
   if final.exists():
     raise FileExistsError(f"{final}: shard already exists (shards are never edited)")
-  temp_siblings.remove_dead(shards_dir, f".tmp-{shard_name}-")  # left by killed writers
   tmp = temp_siblings.new(shards_dir, f".tmp-{shard_name}-")
   try:
     writer = _ShardWriter(tmp, shard_name)

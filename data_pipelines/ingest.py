@@ -241,7 +241,6 @@ def ingest(spec_path, out_dir, *, sensor_files=(), append: bool = False, shard: 
   else:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
       raise FileExistsError(f"{out}: already exists and is not empty (use --append to add a shard)")
-    temp_siblings.remove_dead(out.parent, f".{out.name}.ingest-")  # left by killed runs
     target = temp_siblings.new(out.parent, f".{out.name}.ingest-")
   reports: list[EpisodeReport] = []
   shapes: dict[str, tuple[tuple[int, ...], str]] = {}

@@ -266,7 +266,6 @@ def generate(out_dir, preset: str = "small", seed: int = 0, workers: int | None 
   jobs = shard_jobs(p, seed, splits)
   # Expensive shards first (optical-heavy), so the pool's tail is short.
   order = sorted(range(len(jobs)), key=lambda i: -_cost(jobs[i]))
-  temp_siblings.remove_dead(out.parent, f".{out.name}.tmp-")  # left by killed runs
   tmp = temp_siblings.new(out.parent, f".{out.name}.tmp-")
   tmp.mkdir(parents=True)
   t0 = time.perf_counter()

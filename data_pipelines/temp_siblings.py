@@ -2,7 +2,7 @@
 
 A dataset (or shard) is written into `PARENT/{prefix}{pid}-{host}-{random}` and renamed to its
 final name only when complete, so a reader never sees half of one. A SIGKILLed writer cannot
-remove its temp folder; the next writer of the same output calls `remove_dead` first, which
+remove its temp folder; the next writer of the same output, asking `new` for its own, first
 deletes the temp folders of writers on this host whose process no longer exists. Those of a
 live writer (a concurrent run) and of other hosts (a shared file system) are left alone.
 """
@@ -22,7 +22,9 @@ def _host() -> str:
 
 
 def new(parent, prefix: str) -> Path:
-  """A fresh temp path `parent/{prefix}{pid}-{host}-{random}` (not created)."""
+  """A fresh temp path `parent/{prefix}{pid}-{host}-{random}` (not created), after removing the
+  ones of the same prefix that killed writers on this host left (`remove_dead`)."""
+  remove_dead(parent, prefix)
   return Path(parent) / f"{prefix}{os.getpid()}-{_host()}-{uuid.uuid4().hex[:8]}"
 
 

@@ -42,7 +42,6 @@ def simulate_classification(out_dir, *, sensor: str = "gelsight", preset: str = 
   n = episodes_per_object or p.classification_episodes
   duration = seconds or p.classification_seconds
   out = Path(out_dir)
-  temp_siblings.remove_dead(out.parent, f".{out.name}.tmp-")  # left by killed runs
   tmp = temp_siblings.new(out.parent, f".{out.name}.tmp-")
   rng = np.random.default_rng([seed, SEED_CODE])
   t0 = time.perf_counter()
