@@ -1,5 +1,6 @@
 """Probe runs end to end (files, per-seed metrics, pictures) and finetuning learns a learnable task."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -107,7 +108,6 @@ def _overfittable_task(rng, n_train=32, n_eval=300, dim=64):
 
 
 def test_linear_probe_selects_the_weight_decay_with_the_best_validation_score():
-  import dataclasses
   from htt_jax.probe_train import train_linear
   data, ftr, fval, fte = _overfittable_task(np.random.default_rng(3))
   grid = (1e-4, 1.0, 30.0)
@@ -127,7 +127,6 @@ def test_linear_probe_selects_the_weight_decay_with_the_best_validation_score():
 
 
 def test_linear_probe_without_a_validation_fold_uses_the_configured_weight_decay():
-  import dataclasses
   from htt_jax.probe_train import train_linear
   data, ftr, _, fte = _overfittable_task(np.random.default_rng(4))
   cfg = default_config("linear", steps=50, weight_decay=1.0, weight_decay_grid=(1e-4, 30.0))
