@@ -54,6 +54,20 @@ def _ensure_absl_flags() -> None:
     flags.FLAGS.mark_as_parsed()
 
 
+# XLA's CPU client wraps a host array without copying it when its data is aligned to 64 bytes
+# (numpy guarantees 16): batches built in such buffers reach the step without a copy.
+ALIGNMENT = 64
+
+
+def aligned_empty(shape, dtype) -> np.ndarray:
+  """An uninitialised C-contiguous array whose data starts on an `ALIGNMENT`-byte boundary."""
+  dtype = np.dtype(dtype)
+  nbytes = int(np.prod(shape)) * dtype.itemsize
+  raw = np.empty(nbytes + ALIGNMENT, np.uint8)
+  start = -raw.ctypes.data % ALIGNMENT
+  return raw[start:start + nbytes].view(dtype).reshape(shape)
+
+
 class WindowSource:
   """Random-access source over a list of window ids (the window index of one selection)."""
 
@@ -103,8 +117,8 @@ class _Reader:
     frames = ds.read_frames(sensor, ids)
     refs = self._references(sensor, ids)
     spec, (mean, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
-    return np.stack([preprocess_window(spec, f, r, mean, std, self.image_size)
-                     for f, r in zip(frames, refs)])
+    windows = [preprocess_window(spec, f, r, mean, std, self.image_size) for f, r in zip(frames, refs)]
+    return np.stack(windows, out=aligned_empty((len(windows),) + windows[0].shape, np.float32))
 
 
 class _ReadPairedBatch:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 from pathlib import Path
 
 import jax
@@ -110,3 +111,30 @@ def reconstruct_fn(model: HTT):
     return {s: reconstruct(model, params, s, x, jax.random.fold_in(rng, i))
             for i, (s, x) in enumerate(sorted(x_by_sensor.items()))}
   return jax.jit(fn)
+
+
+class TrainingReconstructions:
+  """The trainer's reconstruction figures of the first `samples` windows of each sensor.
+
+  The jitted function is compiled ahead of time on a background thread from the moment this is
+  made (while the train step compiles), so the first figure does not stall the training loop
+  for a compilation. Inputs are replicated, so any mesh works.
+  """
+
+  def __init__(self, model: HTT, abstract_params, replicated, samples: int = 2):
+    self.model, self.samples, self.replicated = model, samples, replicated
+    sensors = [s for pair in model.pairs for s in pair]
+    x = {s: jax.ShapeDtypeStruct((samples,) + model.window_shape(s), jnp.float32, sharding=replicated)
+         for s in sensors}
+    key = jax.eval_shape(lambda: jax.random.key(0))
+    key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated)
+    self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-compile")
+    self._compiled = self._pool.submit(
+        lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
+    self._pool.shutdown(wait=False)
+
+  def save(self, path, params, x_by_sensor: dict, rng, step: int) -> Path:
+    """Writes the figure of `x_by_sensor` ({sensor: host array [b, ...]}) to `path`."""
+    x = {s: jax.device_put(np.asarray(v[:self.samples]), self.replicated) for s, v in x_by_sensor.items()}
+    results = jax.device_get(self._compiled.result()(params, x, jax.device_put(rng, self.replicated)))
+    return save_reconstructions(path, self.model, results, step, self.samples)

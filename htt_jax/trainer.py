@@ -195,7 +195,8 @@ def train(cfg, workdir) -> dict:
       f"{jax.process_count()} process(es)")
   meta = checkpointing.meta_json(cfg)
   writer = MetricsWriter(workdir, enabled=primary, resume_step=start)
-  recon = figures.reconstruct_fn(model) if cfg.figure_every and jax.process_count() == 1 else None
+  recon = (figures.TrainingReconstructions(model, abstract.params, sharding.replicated(mesh))
+           if cfg.figure_every and jax.process_count() == 1 else None)
   base_key = jax.random.key(cfg.seed)
   pending: list[tuple[int, dict]] = []
   last = {"step": start, "time": time.perf_counter()}
@@ -222,7 +223,8 @@ def train(cfg, workdir) -> dict:
   with mesh, _StopFlag() as stop:
     try:
       while step < cfg.total_steps:
-        batch = sharding.global_batch(mesh, next(data_iter))
+        local_batch = next(data_iter)
+        batch = sharding.global_batch(mesh, local_batch)
         state, metrics = step_fn(state, batch, base_key)
         step += 1
         pending.append((step, metrics))
@@ -236,9 +238,8 @@ def train(cfg, workdir) -> dict:
         if save:
           ckpt.save(step, state, data_iter, meta)
         if recon is not None and step % cfg.figure_every == 0:
-          results = jax.device_get(recon(state.params, ts.flatten_batch(model, batch), base_key))
-          figures.save_reconstructions(workdir / "figures" / f"reconstructions_{step:07d}.png", model,
-                                       results, step)
+          recon.save(workdir / "figures" / f"reconstructions_{step:07d}.png", state.params,
+                     ts.flatten_batch(model, local_batch), base_key, step)
         if stopping:
           break
     finally:

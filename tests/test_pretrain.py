@@ -20,8 +20,17 @@ RUN = (f"--config.total_steps={2 * K}", "--config.log_every=1", f"--config.check
 @pytest.fixture(scope="module")
 def reference_run(tiny_dataset, tmp_path_factory):
   workdir = tmp_path_factory.mktemp("ref")
-  pr.run(pr.tiny_args(workdir, tiny_dataset, *RUN))
+  pr.run(pr.tiny_args(workdir, tiny_dataset, *RUN, f"--config.figure_every={K}"))
   return workdir
+
+
+def _reconstruction_figures(workdir) -> list[str]:
+  """Names of the reconstruction figures, each checked to be a readable image."""
+  import cv2
+  paths = sorted((workdir / "figures").glob("reconstructions_*.png"))
+  for p in paths:
+    assert cv2.imread(str(p)) is not None, p
+  return [p.name for p in paths]
 
 
 def test_uninterrupted_run_writes_everything(reference_run):
@@ -31,6 +40,7 @@ def test_uninterrupted_run_writes_everything(reference_run):
   assert sorted(p.name for p in (reference_run / "checkpoints").iterdir() if p.name.isdigit()) == [str(K), str(2 * K)]
   assert (reference_run / "backbone" / "backbone.json").is_file()
   assert (reference_run / "figures" / "loss_curves.png").is_file()
+  assert _reconstruction_figures(reference_run) == [f"reconstructions_{s:07d}.png" for s in (K, 2 * K)]
   assert list((reference_run / "tensorboard").iterdir())
 
 
@@ -48,8 +58,10 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, ti
 
 def test_fsdp_mesh_on_4_devices_matches_one_device(reference_run, tiny_dataset, tmp_path):
   out = pr.run(pr.tiny_args(tmp_path, tiny_dataset, *RUN, "--config.export_backbone=False",
-                            "--config.mesh=(('data', 2), ('fsdp', 2))"), devices=4)
+                            "--config.mesh=(('data', 2), ('fsdp', 2))", f"--config.figure_every={2 * K}"),
+               devices=4)
   assert "mesh {'data': 2, 'fsdp': 2}; 4 device(s)" in out.stdout
+  assert _reconstruction_figures(tmp_path) == [f"reconstructions_{2 * K:07d}.png"]  # sharded params
   one, four = pr.losses(reference_run), pr.losses(tmp_path)
   assert sorted(one) == sorted(four) == list(range(1, 2 * K + 1))
   np.testing.assert_allclose([four[s] for s in one], [one[s] for s in one], rtol=2e-5)
