@@ -25,12 +25,13 @@ import grain
 import numpy as np
 
 from data_pipelines import hpt_store
-from data_pipelines.preprocess import preprocess_window
+from data_pipelines.preprocess import preprocess_frames, reference_offset
 from htt_jax.sensors import pair_name
 
-# Raw reference frames kept per process: one per (shard, sensor, episode), reused by every
-# window of the episode.
-REFERENCE_CACHE_ENTRIES = 4096
+# Reference terms kept per process (bytes; oldest dropped first): one per (shard, sensor,
+# episode) at the model's resolution, reused by every window of the episode (HPT-sim small at 64 px:
+# ~50 kB each, every pretraining episode fits in ~50 MB).
+REFERENCE_CACHE_BYTES = 256 * 2**20
 
 # augment(sample, rng) -> sample, sample = {sensor: float32 preprocessed window} of one paired
 # sample (pretraining) or {"x": window} (probes); called per sample with a generator that
@@ -90,7 +91,8 @@ class _Reader:
   def __init__(self, dataset: hpt_store.HPTDataset, image_size: int | None):
     self.dataset = dataset
     self.image_size = image_size
-    self._refs: collections.OrderedDict = collections.OrderedDict()
+    self._refs: collections.OrderedDict = collections.OrderedDict()  # key -> reference term
+    self._ref_bytes = 0
 
   def __getstate__(self):
     return {"dataset": self.dataset, "image_size": self.image_size}
@@ -98,27 +100,34 @@ class _Reader:
   def __setstate__(self, state):
     self.__init__(state["dataset"], state["image_size"])
 
-  def _references(self, sensor: str, ids: np.ndarray) -> list[np.ndarray]:
+  def _offsets(self, sensor: str, ids: np.ndarray) -> list[np.ndarray]:
+    """Every window's reference term (`reference_offset`), computed once per episode."""
     ds = self.dataset
     keys = [(sensor,) + k for k in ds.reference_keys(sensor, ids)]
-    missing = [n for n, k in enumerate(keys) if k not in self._refs]
+    missing = {k: n for n, k in reversed(list(enumerate(keys))) if k not in self._refs}
     if missing:
-      fetched = ds.read_references(sensor, ids[missing])
-      for n, ref in zip(missing, fetched):
-        self._refs[keys[n]] = ref
-        if len(self._refs) > REFERENCE_CACHE_ENTRIES:
-          self._refs.popitem(last=False)
-    return [self._refs[k] for k in keys]
+      spec, (mean, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
+      for k, ref in zip(missing, ds.read_references(sensor, ids[list(missing.values())])):
+        offset = reference_offset(spec, ref, mean, std, self.image_size)
+        self._refs[k] = offset
+        self._ref_bytes += offset.nbytes
+    found = [self._refs[k] for k in keys]
+    while self._ref_bytes > REFERENCE_CACHE_BYTES and len(self._refs) > 1:
+      self._ref_bytes -= self._refs.popitem(last=False)[1].nbytes
+    return found
 
   def sensor_batch(self, sensor: str, ids: np.ndarray) -> np.ndarray:
-    """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n]."""
+    """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n], in one
+    `ALIGNMENT`-aligned array; equal to `preprocess_window` of each window, bit for bit."""
     ds = self.dataset
     ids = np.asarray(ids, np.int64)
     frames = ds.read_frames(sensor, ids)
-    refs = self._references(sensor, ids)
-    spec, (mean, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
-    windows = [preprocess_window(spec, f, r, mean, std, self.image_size) for f, r in zip(frames, refs)]
-    return np.stack(windows, out=aligned_empty((len(windows),) + windows[0].shape, np.float32))
+    offsets = self._offsets(sensor, ids)
+    spec, (_, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
+    out = aligned_empty((len(ids), frames.shape[1]) + offsets[0].shape, np.float32)
+    for f, offset, o in zip(frames, offsets, out):
+      preprocess_frames(spec, f, offset, std, self.image_size, out=o)
+    return out
 
 
 class _ReadPairedBatch:

@@ -15,15 +15,71 @@ from htt_jax.sensors import SensorSpec
 cv2.setNumThreads(1)
 
 
+def _resize(spec: SensorSpec, frames: np.ndarray, image_size: int | None,
+            out: np.ndarray | None = None) -> np.ndarray:
+  """float32 copy of optical frames [T, H, W, 3] (or one frame [H, W, 3]) at image_size^2, or of
+  taxel frames as they are."""
+  if spec.is_optical:
+    if frames.ndim not in (3, 4):
+      raise ValueError(f"sensor {spec.name!r}: optical window must be [T, H, W, 3], got {frames.shape}")
+    h, w = frames.shape[-3:-1]
+    if image_size is not None and (h, w) != (image_size, image_size):
+      interp = cv2.INTER_AREA if image_size < h and image_size < w else cv2.INTER_LINEAR
+      if frames.ndim == 3:
+        return cv2.resize(frames.astype(np.float32), (image_size, image_size), interpolation=interp)
+      if out is None:
+        out = np.empty((len(frames), image_size, image_size, frames.shape[-1]), np.float32)
+      for f, o in zip(frames, out):
+        cv2.resize(f.astype(np.float32), (image_size, image_size), dst=o, interpolation=interp)
+      return out
+  elif frames.ndim != 2:
+    raise ValueError(f"sensor {spec.name!r}: taxel window must be [T, C], got {frames.shape}")
+  if out is None:
+    return frames.astype(np.float32)
+  out[...] = frames
+  return out
+
+
+def reference_offset(spec: SensorSpec, reference: np.ndarray, mean: np.ndarray, std: np.ndarray,
+                     image_size: int | None) -> np.ndarray:
+  """`(resize(reference) + mean) / std` float32: what `preprocess_frames` subtracts; one per
+  episode, so a reader computes it once and reuses it for every window of the episode."""
+  reference = np.asarray(reference)
+  if reference.shape[-1] != len(mean) or len(mean) != len(std):
+    raise ValueError(f"sensor {spec.name!r}: {reference.shape[-1]} channels but mean/std have "
+                     f"{len(mean)}/{len(std)}")
+  ref = _resize(spec, reference, image_size) if spec.is_optical else reference.astype(np.float32)
+  ref += np.asarray(mean, np.float32)
+  ref *= (1.0 / np.asarray(std, np.float32)).astype(np.float32)
+  return ref
+
+
+def preprocess_frames(spec: SensorSpec, frames: np.ndarray, offset: np.ndarray, std: np.ndarray,
+                      image_size: int | None, out: np.ndarray | None = None) -> np.ndarray:
+  """`resize(frames) / std - offset` in float32 (into `out` if given), `offset` from
+  `reference_offset`: the same result as `preprocess_window`, bit for bit."""
+  frames = np.asarray(frames)
+  x = _resize(spec, frames, image_size, out)
+  if x.shape[1:] != offset.shape:
+    raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and reference {offset.shape} "
+                     f"differ in frame shape (after resizing)")
+  x *= (1.0 / np.asarray(std, np.float32)).astype(np.float32)
+  x -= offset
+  return x
+
+
 def preprocess_window(spec: SensorSpec, frames: np.ndarray, reference: np.ndarray,
                       mean: np.ndarray, std: np.ndarray, image_size: int | None) -> np.ndarray:
   """Reference subtraction, per-channel normalisation and (optical) resizing of one window.
 
-  Computes `(resize(frames - reference) - mean) * (1 / std)` in float32. Subtraction happens before
-  resizing so no precision is lost to rounding; resizing is linear, so the order of the two
-  does not change the result otherwise. Optical frames are resized to a square
-  `image_size` x `image_size` (the whole gel, aspect ratio not kept) with area averaging when
-  shrinking (no aliasing) and bilinear interpolation when enlarging.
+  Computes `(resize(frames - reference) - mean) / std` in float32, as
+  `resize(frames) / std - (resize(reference) + mean) / std`: resizing is linear, so the two are
+  equal up to float32 rounding (~1e-6 of the result), and the second form lets a reader compute
+  the reference term once per episode (`reference_offset`) and apply it with `preprocess_frames`
+  (about half the work per window). Everything is float32 before resizing, so no precision is
+  lost to rounding. Optical frames are resized to a square `image_size` x `image_size` (the whole
+  gel, aspect ratio not kept) with area averaging when shrinking (no aliasing) and bilinear
+  interpolation when enlarging.
 
   Args:
     spec: the sensor.
@@ -42,23 +98,5 @@ def preprocess_window(spec: SensorSpec, frames: np.ndarray, reference: np.ndarra
   if frames.shape[1:] != reference.shape:
     raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and reference {reference.shape} "
                      f"differ in frame shape")
-  if frames.shape[-1] != len(mean) or len(mean) != len(std):
-    raise ValueError(f"sensor {spec.name!r}: {frames.shape[-1]} channels but mean/std have "
-                     f"{len(mean)}/{len(std)}")
-  scale = (1.0 / np.asarray(std, np.float32)).astype(np.float32)
-  mean = np.asarray(mean, np.float32)
-  # A float32 reference makes numpy cast only the frames (twice as fast as casting both).
-  diff = np.subtract(frames, reference.astype(np.float32), dtype=np.float32)
-  if spec.is_optical:
-    if frames.ndim != 4:
-      raise ValueError(f"sensor {spec.name!r}: optical window must be [T, H, W, 3], got {frames.shape}")
-    h, w = frames.shape[1:3]
-    if image_size is not None and (h, w) != (image_size, image_size):
-      interp = cv2.INTER_AREA if image_size < h and image_size < w else cv2.INTER_LINEAR
-      diff = np.stack([cv2.resize(f, (image_size, image_size), interpolation=interp)
-                       for f in diff])
-  elif frames.ndim != 2:
-    raise ValueError(f"sensor {spec.name!r}: taxel window must be [T, C], got {frames.shape}")
-  diff -= mean
-  diff *= scale
-  return diff
+  return preprocess_frames(spec, frames, reference_offset(spec, reference, mean, std, image_size),
+                           std, image_size)

@@ -209,7 +209,9 @@ def test_preprocess_window_formula():
   ref = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
   mean, std = np.array([1.0, -2.0, 3.0], np.float32), np.array([10.0, 20.0, 5.0], np.float32)
   same_size = preprocess_window(spec, frames, ref, mean, std, None)
-  np.testing.assert_allclose(same_size, (frames.astype(np.float64) - ref - mean) / std, rtol=1e-6, atol=1e-6)
+  # frames / std - (ref + mean) / std in float32: a few ulps of 255 / std (= 51 here) at most.
+  ulps = 4 * np.finfo(np.float32).eps * 255 / std.min()
+  np.testing.assert_allclose(same_size, (frames.astype(np.float64) - ref - mean) / std, rtol=0, atol=ulps)
   small = preprocess_window(spec, frames, ref, mean, std, 8)
   assert small.shape == (4, 8, 8, 3) and small.dtype == np.float32
   area = cv2.resize(frames[2].astype(np.float32) - ref, (8, 8), interpolation=cv2.INTER_AREA)
