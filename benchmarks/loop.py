@@ -5,20 +5,24 @@ Usage:
   python -m benchmarks.loop --config experiments/configs/htt_cpu.py --data_root DIR
 
 Runs the real `htt_jax.trainer.train` for `--steps` steps (config.total_steps is set to it; the
-log / checkpoint / figure periods stay the config's, so at the default 280 steps the window
-holds the CPU default's checkpoint at step 200 and figure at step 250) and stamps every call
-of the jitted step. The trainer blocks on the metrics every `log_every` steps, so the call
-after such a flush starts once every earlier step has finished: the time between two such
-calls is the exact loop time of the steps between them. Loop time is taken from the first
-flush after `--skip` steps to the last flush before the end (compilation and start-up are
-reported apart; the startup figure includes the bare-step timing before the run).
+log / checkpoint / figure periods stay the config's, so at the default 280 steps the window,
+steps 25-275, holds the CPU default's checkpoint and figure at step 150) and stamps every call of the jitted
+step. The trainer blocks on the metrics every `log_every` steps, so the call after such a flush
+starts once every earlier step has finished: the time between two such calls is the exact loop
+time of the steps between them.
 
-The same compiled step is timed alone before and after the run, back to back on a batch of the
-same shapes, in both alpha phases, and the pure-step time of the loop's own mix of phases is compared with the loop:
+The reference is the same compiled step alone, measured inside the run so that it sees the
+machine as the loop does (a shared machine drifts by several per cent over minutes): every
+`--probe_every` steps, at a flush that saves nothing, the benchmark copies the train state and runs the step
+`--probe_repeats` + 1 times back to back on the batch about to be trained (the first run lets the
+input pipeline fill its prefetch buffer, the others are timed), then the loop goes on with the
+real state. Probe time is excluded from the loop time. Each window between two probes is
+compared with the mean of its two probes (per alpha phase; a phase neither end measured takes
+the nearest probe of that phase):
   loop_efficiency = pure step time of the window's steps / loop time of the window,
-in wall time and in process CPU time (all threads, the data threads included; on a CPU shared
-with other jobs the CPU-time figure is the steadier one). Every log period is also reported on
-its own, marked when it holds a checkpoint save or a figure.
+in wall time and in process CPU time (all threads, the data threads included). The loop resumes
+after a probe with a full prefetch buffer; that favours the loop by at most `prefetch` batches of
+input work per window (~0.2 % of a 50-step CPU-default window).
 
 Data: `--data_root`, else the cached simulated `small` set (~/.cache/htt_jax/hpt-sim-small-seed0)
 if it exists, else a `tiny` set simulated into a temporary folder (the benchmark never generates
@@ -38,16 +42,36 @@ from absl import app, flags
 from ml_collections import config_flags
 
 
-class _TimedStep:
-  """Wraps the jitted step; records the wall and process CPU time of every call (dispatch)."""
+class _ProbedStep:
+  """Wraps the jitted step: stamps every call (wall and process CPU time) and, at the calls
+  listed in `probe_at`, first times the bare step on a copy of the state."""
 
-  def __init__(self, fn):
-    self.fn, self.calls, self.cpu = fn, [], []
+  def __init__(self, fn, probe_at: set[int], repeats: int, phase_of):
+    self.fn, self.probe_at, self.repeats, self.phase_of = fn, probe_at, repeats, phase_of
+    self.calls, self.cpu = [], []  # entry of call c (= dispatch of step c + 1), before any probe
+    self.resume, self.resume_cpu = {}, {}  # end of the probe at call c
+    self.probes = {}  # call c -> (phase, wall s/step, cpu s/step)
 
-  def __call__(self, *args):
+  def __call__(self, state, batch, key):
+    import jax
+    import jax.numpy as jnp
+
+    c = len(self.calls)
     self.calls.append(time.perf_counter())
     self.cpu.append(time.process_time())
-    return self.fn(*args)
+    if c in self.probe_at:
+      probe = jax.tree.map(jnp.copy, state)
+      probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
+      jax.block_until_ready(probe)
+      t0, c0 = time.perf_counter(), time.process_time()
+      for _ in range(self.repeats):
+        probe, metrics = self.fn(probe, batch, key)
+      jax.block_until_ready((probe, metrics))
+      self.probes[c] = (self.phase_of(c), (time.perf_counter() - t0) / self.repeats,
+                        (time.process_time() - c0) / self.repeats)
+      del probe
+      self.resume[c], self.resume_cpu[c] = time.perf_counter(), time.process_time()
+    return self.fn(state, batch, key)
 
 
 def pick_data_root(cfg, data_root: str, tmp: str) -> tuple[str, str]:
@@ -64,61 +88,46 @@ def pick_data_root(cfg, data_root: str, tmp: str) -> tuple[str, str]:
   return str(root), "tiny (small is not cached; generated here)"
 
 
-def pure_step_times(captured, cfg, repeats: int = 20) -> dict[str, dict[str, float]]:
-  """Wall and CPU seconds per step of the trainer's compiled step alone, back to back, per
-  alpha phase: {"wall": {phase: s}, "cpu": {phase: s}}."""
-  import jax
-  import numpy as np
-
-  from benchmarks.step import _phase_step
-  from htt_jax import sharding
-  from htt_jax.synthetic_batch import synthetic_batch
-
-  model, mesh, abstract, init_fn, step_fn = captured
-  out = {"wall": {}, "cpu": {}}
-  with jax.set_mesh(mesh):
-    batch = sharding.global_batch(mesh, synthetic_batch(model, cfg.batch_size))
-    key = jax.random.key(cfg.seed)
-    state = init_fn(key)
-    for phase in ("mae", "align"):
-      step0 = np.int32(_phase_step(cfg, phase))
-
-      def run(state):
-        return step_fn(state.replace(step=jax.device_put(step0, abstract.step.sharding)), batch, key)
-
-      for _ in range(2):
-        state, metrics = run(state)
-      jax.block_until_ready(state)
-      t0, c0 = time.perf_counter(), time.process_time()
-      for _ in range(repeats):
-        state, metrics = run(state)
-      jax.block_until_ready((state, metrics))
-      out["wall"][phase] = (time.perf_counter() - t0) / repeats
-      out["cpu"][phase] = (time.process_time() - c0) / repeats
-  return out
-
-
-def measure(cfg, *, steps: int, skip: int, data_root: str = "", workdir: str = "") -> dict:
+def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
+            data_root: str = "", workdir: str = "") -> dict:
   import jax
 
   from htt_jax import schedules, trainer
 
   cfg = cfg.copy_and_resolve_references()
-  if steps <= skip + 2 * cfg.log_every:
-    raise ValueError(f"--steps={steps} must exceed --skip={skip} by two log periods "
-                     f"({cfg.log_every} steps each)")
+  if probe_every % cfg.log_every:
+    raise ValueError(f"--probe_every={probe_every} must be a multiple of log_every={cfg.log_every} "
+                     f"(a probe needs the flush that precedes it)")
+  # Flush steps from the first after `skip`, every `probe_every`; one that saves a checkpoint or
+  # a figure moves on by a log period (an asynchronous save would still be running in the probe).
+  first = -(-skip // cfg.log_every) * cfg.log_every
+  probes = []
+  for s in range(first, steps, probe_every):
+    if any(every and s % every == 0 for every in (cfg.checkpoint_every, cfg.figure_every)):
+      s += cfg.log_every
+    if s < steps:
+      probes.append(s)
+  if len(probes) < 2:
+    raise ValueError(f"--steps={steps} must hold two probes after --skip={skip} "
+                     f"(every {probe_every} steps)")
   cfg.total_steps = steps
   cfg.export_backbone = False  # a one-time cost after the last step, outside the window
-  captured, stamps, pure_before = [], [], []
+
+  def alpha_positive(s):  # step index s (the call that dispatches step s + 1)
+    return float(schedules.align_weight(s, weight_max=cfg.align_weight_max,
+                                        hold_steps=cfg.align_hold_steps,
+                                        ramp_steps=cfg.align_ramp_steps)) > 0
+
+  def phase_of(s):
+    return "align" if alpha_positive(s) else "mae"
+
+  wrapped = []
   real_build = trainer.build
 
   def build(c):
     model, tx, mesh, abstract, init_fn, step_fn = real_build(c)
-    timed = _TimedStep(step_fn)
-    captured.extend([model, mesh, abstract, init_fn, step_fn])
-    stamps.append(timed)
-    pure_before.append(pure_step_times(captured, c))  # compiles the step the trainer will use
-    return model, tx, mesh, abstract, init_fn, timed
+    wrapped.append(_ProbedStep(step_fn, set(probes), probe_repeats, phase_of))
+    return model, tx, mesh, abstract, init_fn, wrapped[0]
 
   with tempfile.TemporaryDirectory(prefix="htt-loop-") as tmp:
     root, how = pick_data_root(cfg, data_root, tmp)
@@ -130,53 +139,51 @@ def measure(cfg, *, steps: int, skip: int, data_root: str = "", workdir: str = "
     finally:
       trainer.build = real_build
     t_end = time.perf_counter()
-    calls, cpu = stamps[0].calls, stamps[0].cpu
-    # calls[s] is the dispatch of step s + 1; after a flush at step s it waits for every step <= s.
-    flushes = [s for s in range(cfg.log_every, steps, cfg.log_every) if s >= skip]
-    first, last = flushes[0], flushes[-1]
-    after = pure_step_times(captured, cfg)
-  # The bare step is timed before and after the run; their mean is the reference.
-  pure = {kind: {ph: (pure_before[0][kind][ph] + after[kind][ph]) / 2 for ph in after[kind]}
-          for kind in after}
+  step = wrapped[0]
 
-  def alpha_positive(s):
-    return float(schedules.align_weight(s, weight_max=cfg.align_weight_max,
-                                        hold_steps=cfg.align_hold_steps,
-                                        ramp_steps=cfg.align_ramp_steps)) > 0
-
-  def pure_time(a, b, kind):  # the bare step's time for steps a+1..b (step indices a..b-1)
-    return sum(pure[kind]["align" if alpha_positive(s) else "mae"] for s in range(a, b))
+  def pure(s, kind, ends):  # the bare step's time for step index s, from the probes `ends`
+    k = 1 if kind == "wall" else 2
+    same = [step.probes[e][k] for e in ends if step.probes[e][0] == phase_of(s)]
+    if not same:
+      nearest = min((e for e in step.probes if step.probes[e][0] == phase_of(s)),
+                    key=lambda e: abs(e - s))
+      same = [step.probes[nearest][k]]
+    return sum(same) / len(same)
 
   windows = []
-  for a, b in zip(flushes[:-1], flushes[1:]):
+  for a, b in zip(probes[:-1], probes[1:]):
     events = [e for e, every in (("checkpoint", cfg.checkpoint_every), ("figure", cfg.figure_every))
               if every and any(s % every == 0 for s in range(a + 1, b + 1))]
-    windows.append({"steps": [a, b], "events": events, "loop_s": calls[b] - calls[a],
-                    "loop_cpu_s": cpu[b] - cpu[a], "pure_s": pure_time(a, b, "wall"),
-                    "pure_cpu_s": pure_time(a, b, "cpu")})
-  loop_s, loop_cpu = calls[last] - calls[first], cpu[last] - cpu[first]
-  pure_s, pure_cpu = pure_time(first, last, "wall"), pure_time(first, last, "cpu")
+    windows.append({
+        "steps": [a, b], "events": events,
+        "loop_s": step.calls[b] - step.resume[a], "loop_cpu_s": step.cpu[b] - step.resume_cpu[a],
+        "pure_s": sum(pure(s, "wall", (a, b)) for s in range(a, b)),
+        "pure_cpu_s": sum(pure(s, "cpu", (a, b)) for s in range(a, b))})
+
+  def total(key, ws):
+    return sum(w[key] for w in ws)
+
   plain = [w for w in windows if not w["events"]]
-  window = last - first
-  n_align = sum(alpha_positive(s) for s in range(first, last))
+  loop_s, pure_s = total("loop_s", windows), total("pure_s", windows)
+  n = probes[-1] - probes[0]
+  n_align = sum(alpha_positive(s) for s in range(probes[0], probes[-1]))
   return {
       "batch_size": cfg.batch_size, "data": root, "data_source": how,
-      "window_steps": [first, last], "window_phases": {"mae": window - n_align, "align": n_align},
+      "window_steps": [probes[0], probes[-1]], "window_phases": {"mae": n - n_align, "align": n_align},
       "checkpoint_every": cfg.checkpoint_every, "log_every": cfg.log_every,
-      "figure_every": cfg.figure_every,
-      "loop_s_per_step": loop_s / window, "loop_samples_per_s": cfg.batch_size * window / loop_s,
-      "pure_step_s": pure["wall"], "pure_step_cpu_s": pure["cpu"],
-      "pure_step_before_after": [pure_before[0], after],
-      "pure_s_per_step_mix": pure_s / window, "pure_samples_per_s_mix": cfg.batch_size * window / pure_s,
+      "figure_every": cfg.figure_every, "probe_every": probe_every, "probe_repeats": probe_repeats,
+      "probes": {str(c): {"phase": p, "wall_s": w, "cpu_s": u} for c, (p, w, u) in step.probes.items()},
+      "loop_s_per_step": loop_s / n, "loop_samples_per_s": cfg.batch_size * n / loop_s,
+      "pure_s_per_step_mix": pure_s / n, "pure_samples_per_s_mix": cfg.batch_size * n / pure_s,
       "loop_efficiency": pure_s / loop_s, "loop_overhead_frac": 1.0 - pure_s / loop_s,
-      "loop_efficiency_cpu_time": pure_cpu / loop_cpu,
-      "plain_windows_efficiency": sum(w["pure_s"] for w in plain) / sum(w["loop_s"] for w in plain),
-      "plain_windows_efficiency_cpu_time": (sum(w["pure_cpu_s"] for w in plain)
-                                            / sum(w["loop_cpu_s"] for w in plain)),
+      "loop_efficiency_cpu_time": total("pure_cpu_s", windows) / total("loop_cpu_s", windows),
+      "plain_windows_efficiency": total("pure_s", plain) / total("loop_s", plain) if plain else None,
+      "plain_windows_efficiency_cpu_time": (total("pure_cpu_s", plain) / total("loop_cpu_s", plain)
+                                            if plain else None),
       "event_windows_extra_s": {"+".join(w["events"]): w["loop_s"] - w["pure_s"] for w in windows
                                 if w["events"]},
       "windows": windows,
-      "startup_to_first_step_s": calls[0] - t_start, "train_total_s": t_end - t_start,
+      "startup_to_first_step_s": step.calls[0] - t_start, "train_total_s": t_end - t_start,
       "devices": jax.device_count(),
   }
 
@@ -186,6 +193,8 @@ def _define_flags():
   config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
   flags.DEFINE_integer("steps", 280, "loop steps (config.total_steps is set to this)")
   flags.DEFINE_integer("skip", 20, "steps left out of the window (compilation, warm-up)")
+  flags.DEFINE_integer("probe_every", 50, "steps between in-run timings of the bare step")
+  flags.DEFINE_integer("probe_repeats", 3, "timed bare steps per probe")
   flags.DEFINE_string("data_root", "", "HPT store (default: cached small, else a fresh tiny)")
   flags.DEFINE_string("workdir", "", "trainer workdir (default: a temporary folder)")
   flags.DEFINE_bool("json", False, "print only the JSON result")
@@ -199,7 +208,8 @@ def main(_):
   load = round(os.getloadavg()[0], 2)
   res = {"config": config_flags.get_config_filename(f["config"]), "overrides": sys.argv[1:],
          "load_avg_1min_before": load}
-  res.update(measure(f.config, steps=f.steps, skip=f.skip, data_root=f.data_root, workdir=f.workdir))
+  res.update(measure(f.config, steps=f.steps, skip=f.skip, probe_every=f.probe_every,
+                     probe_repeats=f.probe_repeats, data_root=f.data_root, workdir=f.workdir))
   res["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
   if f.out:
     write_json_atomic(f.out, res)
