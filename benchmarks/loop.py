@@ -14,15 +14,19 @@ time of the steps between them.
 The reference is the same compiled step alone, measured inside the run so that it sees the
 machine as the loop does (a shared machine drifts by several per cent over minutes): every
 `--probe_every` steps, at a flush that saves nothing, the benchmark copies the train state and runs the step
-`--probe_repeats` + 1 times back to back on the batch about to be trained (the first run lets the
-input pipeline fill its prefetch buffer, the others are timed), then the loop goes on with the
-real state. Probe time is excluded from the loop time. Each window between two probes is
+`--probe_repeats` + 1 times on the batch about to be trained (the first run lets the input
+pipeline fill its prefetch buffer; the others are timed one by one and their median is the
+probe), then the loop goes on with the real state. Probe time is excluded from the loop time. Each window between two probes is
 compared with the mean of its two probes (per alpha phase; a phase neither end measured takes
 the nearest probe of that phase):
   loop_efficiency = pure step time of the window's steps / loop time of the window,
-in wall time and in process CPU time (all threads, the data threads included). The loop resumes
+in wall time and in process CPU time (all threads, the data threads included), and in wall time
+against one run-wide reference (the median probe of each phase), which a single slow probe
+cannot move. The loop resumes
 after a probe with a full prefetch buffer; that favours the loop by at most `prefetch` batches of
-input work per window (~0.2 % of a 50-step CPU-default window).
+input work per window (~0.2 % of a 50-step CPU-default window). Each window also reports the
+CPU time the hypervisor gave to other guests meanwhile (`steal_s`, from /proc/stat): on a shared
+virtual machine that is time neither the loop nor the step had.
 
 Data: `--data_root`, else the cached simulated `small` set (~/.cache/htt_jax/hpt-sim-small-seed0)
 if it exists, else a `tiny` set simulated into a temporary folder (the benchmark never generates
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -40,6 +45,16 @@ from pathlib import Path
 
 from absl import app, flags
 from ml_collections import config_flags
+
+
+def steal_seconds() -> float | None:
+  """CPU time the hypervisor gave to other guests so far (all CPUs; /proc/stat), or None."""
+  try:
+    with open("/proc/stat") as f:
+      fields = f.readline().split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+  except (OSError, IndexError, ValueError):
+    return None
 
 
 class _ProbedStep:
@@ -51,6 +66,7 @@ class _ProbedStep:
     self.calls, self.cpu = [], []  # entry of call c (= dispatch of step c + 1), before any probe
     self.resume, self.resume_cpu = {}, {}  # end of the probe at call c
     self.probes = {}  # call c -> (phase, wall s/step, cpu s/step)
+    self.steal = {}  # call c -> steal_seconds() at the probe
 
   def __call__(self, state, batch, key):
     import jax
@@ -60,15 +76,18 @@ class _ProbedStep:
     self.calls.append(time.perf_counter())
     self.cpu.append(time.process_time())
     if c in self.probe_at:
+      self.steal[c] = steal_seconds()
       probe = jax.tree.map(jnp.copy, state)
       probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
       jax.block_until_ready(probe)
-      t0, c0 = time.perf_counter(), time.process_time()
-      for _ in range(self.repeats):
+      walls, cpus = [], []
+      for _ in range(self.repeats):  # each step timed alone; the median resists a hiccup
+        t0, c0 = time.perf_counter(), time.process_time()
         probe, metrics = self.fn(probe, batch, key)
-      jax.block_until_ready((probe, metrics))
-      self.probes[c] = (self.phase_of(c), (time.perf_counter() - t0) / self.repeats,
-                        (time.process_time() - c0) / self.repeats)
+        jax.block_until_ready((probe, metrics))
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+      self.probes[c] = (self.phase_of(c), statistics.median(walls), statistics.median(cpus))
       del probe
       self.resume[c], self.resume_cpu[c] = time.perf_counter(), time.process_time()
     return self.fn(state, batch, key)
@@ -150,6 +169,9 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
       same = [step.probes[nearest][k]]
     return sum(same) / len(same)
 
+  median_probe = {ph: statistics.median(w for p, w, _ in step.probes.values() if p == ph)
+                  for ph in {p for p, _, _ in step.probes.values()}}
+
   windows = []
   for a, b in zip(probes[:-1], probes[1:]):
     events = [e for e, every in (("checkpoint", cfg.checkpoint_every), ("figure", cfg.figure_every))
@@ -158,7 +180,8 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
         "steps": [a, b], "events": events,
         "loop_s": step.calls[b] - step.resume[a], "loop_cpu_s": step.cpu[b] - step.resume_cpu[a],
         "pure_s": sum(pure(s, "wall", (a, b)) for s in range(a, b)),
-        "pure_cpu_s": sum(pure(s, "cpu", (a, b)) for s in range(a, b))})
+        "pure_cpu_s": sum(pure(s, "cpu", (a, b)) for s in range(a, b)),
+        "steal_s": None if step.steal[a] is None else step.steal[b] - step.steal[a]})
 
   def total(key, ws):
     return sum(w[key] for w in ws)
@@ -177,6 +200,9 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
       "pure_s_per_step_mix": pure_s / n, "pure_samples_per_s_mix": cfg.batch_size * n / pure_s,
       "loop_efficiency": pure_s / loop_s, "loop_overhead_frac": 1.0 - pure_s / loop_s,
       "loop_efficiency_cpu_time": total("pure_cpu_s", windows) / total("loop_cpu_s", windows),
+      # The same with one reference for the whole run: the median probe of each phase.
+      "loop_efficiency_median_reference": sum(median_probe[phase_of(s)]
+                                              for s in range(probes[0], probes[-1])) / loop_s,
       "plain_windows_efficiency": total("pure_s", plain) / total("loop_s", plain) if plain else None,
       "plain_windows_efficiency_cpu_time": (total("pure_cpu_s", plain) / total("loop_cpu_s", plain)
                                             if plain else None),
@@ -194,7 +220,7 @@ def _define_flags():
   flags.DEFINE_integer("steps", 280, "loop steps (config.total_steps is set to this)")
   flags.DEFINE_integer("skip", 20, "steps left out of the window (compilation, warm-up)")
   flags.DEFINE_integer("probe_every", 50, "steps between in-run timings of the bare step")
-  flags.DEFINE_integer("probe_repeats", 3, "timed bare steps per probe")
+  flags.DEFINE_integer("probe_repeats", 5, "timed bare steps per probe")
   flags.DEFINE_string("data_root", "", "HPT store (default: cached small, else a fresh tiny)")
   flags.DEFINE_string("workdir", "", "trainer workdir (default: a temporary folder)")
   flags.DEFINE_bool("json", False, "print only the JSON result")
