@@ -128,10 +128,9 @@ class TrainingReconstructions:
          for s in sensors}
     key = jax.eval_shape(lambda: jax.random.key(0))
     key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated)
-    self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-compile")
-    self._compiled = self._pool.submit(
-        lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
-    self._pool.shutdown(wait=False)
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-compile")
+    self._compiled = pool.submit(lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
+    pool.shutdown(wait=False)  # the thread ends after the compilation; result() waits for it
 
   def save(self, path, params, x_by_sensor: dict, rng, step: int) -> Path:
     """Writes the figure of `x_by_sensor` ({sensor: host array [b, ...]}) to `path`."""
