@@ -13,13 +13,14 @@ or with zarr-python; nothing needs this module.
                                     windows}}}}, pair_windows {"a+b": {split: windows}}, counts,
                                     norm_stats {sensor: {mean [C], std [C], count, source}}, shards
                                     [{name, episodes, windows}], vocab {splits, folds, slip_classes},
-                                    provenance {...}.
+                                    provenance {...}, sha256 (of the rest: see `CHECKSUM_KEY`).
       shards/<shard>/               one writer's output, complete or absent (written into
                                     shards/.tmp-* and renamed into place), never edited.
         shard.json                  sensors (the column order of the [W, S] window arrays below),
                                     sensor_specs, frame_shapes, dtypes, counts, per-split per-sensor
                                     normalisation sums (count, mean, m2), and the episode table's
-                                    text columns: episode_id, object_name, motion, sensors (per row).
+                                    text columns: episode_id, object_name, motion, sensors (per row);
+                                    sha256 as in manifest.json.
         episodes/split      [E] int8    index into vocab.splits
         episodes/fold       [E] int8    index into vocab.folds
         episodes/object_id  [E] int32   classification label, -1 if none
@@ -62,6 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import hashlib
 import json
 import os
 import re
@@ -90,8 +92,21 @@ _STATS_BLOCK = 16
 _SHARD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
+# manifest.json and shard.json carry the SHA-256 of their own content under this key, so a
+# damaged byte (which JSON would often still parse, e.g. one digit of a statistic) is an error.
+CHECKSUM_KEY = "sha256"
+
+
+def _digest(obj) -> str:
+  """SHA-256 of the canonical JSON of `obj` (sorted keys, no spaces)."""
+  return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def _write_json_atomic(path: Path, obj) -> None:
-  """Writes JSON to `path` through a temp file, fsync and rename: readers see old or new."""
+  """Writes JSON with its checksum to `path` through a temp file, fsync and rename: readers see
+  old or new."""
+  obj = json.loads(json.dumps(obj))  # the checksum covers what a reader parses back
+  obj[CHECKSUM_KEY] = _digest(obj)
   tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
   with open(tmp, "w") as f:
     json.dump(obj, f, indent=1)
@@ -115,13 +130,21 @@ def _write_group(path: Path, attributes: dict | None = None) -> None:
 
 
 def _read_json(path: Path, what: str) -> dict:
+  """The parsed file without its checksum; StoreError naming `path` if it is missing, not JSON,
+  or its content does not match its checksum (files written before checksums have none)."""
   if not path.exists():
     raise StoreError(f"{path}: missing {what}")
   try:
     with open(path) as f:
-      return json.load(f)
+      obj = json.load(f)
   except (json.JSONDecodeError, UnicodeDecodeError) as e:
     raise StoreError(f"{path}: {what} is not valid JSON: {e}") from None
+  if isinstance(obj, dict) and CHECKSUM_KEY in obj:
+    want = obj.pop(CHECKSUM_KEY)
+    if _digest(obj) != want:
+      raise StoreError(f"{path}: {what} does not match its {CHECKSUM_KEY} checksum: the file was "
+                       f"changed after it was written (damaged, or edited by hand)")
+  return obj
 
 
 # ---------------------------------------------------------------------------------------------

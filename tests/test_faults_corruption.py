@@ -101,3 +101,30 @@ def test_random_chunk_damage_is_reported_never_silent(pristine, tmp_path, fault)
     shutil.rmtree(root)
   print(json.dumps({"fault": fault, "trials": TRIALS_PER_FAULT, "caught_on_read": caught_on_read}))
   assert caught_on_read > 0  # the draws reached data the loader reads, not only side tables
+
+
+def _flip_a_digit(path, rng: random.Random) -> str:
+  """Changes one digit of a JSON file: it still parses, with one number silently different."""
+  text = path.read_text()
+  at = rng.choice([i for i, ch in enumerate(text) if ch.isdigit()])
+  digit = str((int(text[at]) + rng.randrange(1, 10)) % 10)
+  path.write_text(text[:at] + digit + text[at + 1:])
+  return f"digit at char {at}: {text[at]} -> {digit}"
+
+
+@pytest.mark.parametrize("name", ["manifest.json", "shard.json"])
+def test_a_changed_digit_in_dataset_metadata_is_an_error_naming_the_file(pristine, tmp_path, name):
+  root0, _ = pristine
+  rng = random.Random(f"{SEED}-{name}")
+  candidates = sorted(root0.glob(name if name == "manifest.json" else f"shards/*/{name}"))
+  for trial in range(TRIALS_PER_FAULT):
+    root = tmp_path / f"t{trial}"
+    shutil.copytree(root0, root)
+    victim = root / rng.choice(candidates).relative_to(root0)
+    what = _flip_a_digit(victim, rng)
+    json.loads(victim.read_text())  # still valid JSON: only the checksum can tell
+    with pytest.raises(StoreError, match=f"{victim}: .* does not match its sha256 checksum"):
+      hpt_store.open_dataset(root)
+    problems = [p for p in validate.validate(root) if p.error]
+    assert any(p.path == str(victim) and "checksum" in p.message for p in problems), (what, problems)
+    shutil.rmtree(root)

@@ -26,9 +26,10 @@ def _frames_file(root, shard, sensor, row=0):
 
 
 def _edit_manifest(root, fn):
-  m = json.loads((root / "manifest.json").read_text())
+  """A manifest written wrong (as by a buggy writer: its checksum matches its content)."""
+  m = hpt_store.read_manifest(root)
   fn(m)
-  (root / "manifest.json").write_text(json.dumps(m))
+  hpt_store._write_json_atomic(root / "manifest.json", m)  # pylint: disable=protected-access
 
 
 def test_sound_dataset_has_no_problems(tmp_path, monkeypatch, capsys):
