@@ -12,8 +12,9 @@ for the paper), gel-like images (smooth shading, a moving contact blob, sensor n
 compression and decoding cost what real frames cost. Files are read through the page
 cache, as on a machine whose dataset fits in memory.
 
-Reported per (preset, workers): batches/s and paired samples/s over --batches batches after
---warmup batches (worker start-up and first reads excluded).
+Reported per (preset, workers): batches/s, paired samples/s and CPU milliseconds of this process
+per batch over --batches batches after --warmup batches (worker start-up and first reads
+excluded).
 """
 
 from __future__ import annotations
@@ -94,10 +95,10 @@ def measure(root, preset, workers, batches, warmup, read_threads):
   try:
     for _ in range(warmup):
       next(it)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(batches):
       batch = next(it)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
   finally:
     it.close()
   shapes = {p: {s: list(v.shape) for s, v in g.items()} for p, g in batch.items()}
@@ -105,6 +106,9 @@ def measure(root, preset, workers, batches, warmup, read_threads):
   return {"preset": preset, "workers": workers, "read_threads": read_threads,
           "batch_size": batch_size, "image_size": image_size, "batches": batches,
           "batches_per_s": round(batches / dt, 3), "samples_per_s": round(batches * batch_size / dt, 1),
+          # CPU seconds of this process per batch (all its threads; worker processes not counted):
+          # what the input costs a training step that shares the cores with it.
+          "cpu_ms_per_batch": round(cpu / batches * 1e3, 2),
           "shapes": shapes}
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import os
 from pathlib import Path
 
 import jax
@@ -49,10 +50,15 @@ def _as_image(window_TxHxWx3):
 
 
 def save_reconstructions(path, model: HTT, results: dict, step: int, samples: int = 2) -> Path:
-  """results: sensor -> (input, masked, reconstruction) batches. One row per sensor sample."""
-  plt = _pyplot()
+  """results: sensor -> (input, masked, reconstruction) batches. One row per sensor sample.
+
+  Uses matplotlib's object API only (no pyplot state), so any one thread may call it; the file
+  is written to a temporary name and renamed.
+  """
+  from matplotlib.figure import Figure
   rows = [(s, i) for s in results for i in range(min(samples, results[s][0].shape[0]))]
-  fig, axes = plt.subplots(len(rows), 3, figsize=(9, 2.4 * len(rows)), squeeze=False)
+  fig = Figure(figsize=(9, 2.4 * len(rows)))
+  axes = fig.subplots(len(rows), 3, squeeze=False)
   for r, (sensor, i) in enumerate(rows):
     spec = model.spec(sensor)
     for c, (title, arr) in enumerate(zip(("input", "masked", "reconstruction"), results[sensor])):
@@ -72,8 +78,9 @@ def save_reconstructions(path, model: HTT, results: dict, step: int, samples: in
   fig.tight_layout()
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  fig.savefig(path, dpi=80)
-  plt.close(fig)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  fig.savefig(tmp, dpi=80, format="png")
+  os.replace(tmp, path)
   return path
 
 
@@ -118,7 +125,8 @@ class TrainingReconstructions:
 
   The jitted function is compiled ahead of time on a background thread from the moment this is
   made (while the train step compiles), so the first figure does not stall the training loop
-  for a compilation. Inputs are replicated, so any mesh works.
+  for a compilation, and figures are drawn on another background thread while training goes on
+  (one at a time; `close` waits for the last). Inputs are replicated, so any mesh works.
   """
 
   def __init__(self, model: HTT, abstract_params, replicated, samples: int = 2):
@@ -131,9 +139,26 @@ class TrainingReconstructions:
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-compile")
     self._compiled = pool.submit(lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
     pool.shutdown(wait=False)  # the thread ends after the compilation; result() waits for it
+    self._drawer = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-draw")
+    self._drawn: concurrent.futures.Future | None = None
 
-  def save(self, path, params, x_by_sensor: dict, rng, step: int) -> Path:
-    """Writes the figure of `x_by_sensor` ({sensor: host array [b, ...]}) to `path`."""
+  def save(self, path, params, x_by_sensor: dict, rng, step: int) -> None:
+    """Reconstructs `x_by_sensor` ({sensor: host array [b, ...]}) now and draws the figure to
+    `path` in the background (after the previous figure is done)."""
     x = {s: jax.device_put(np.asarray(v[:self.samples]), self.replicated) for s, v in x_by_sensor.items()}
     results = jax.device_get(self._compiled.result()(params, x, jax.device_put(rng, self.replicated)))
-    return save_reconstructions(path, self.model, results, step, self.samples)
+    self.wait()
+    self._drawn = self._drawer.submit(save_reconstructions, path, self.model, results, step,
+                                      self.samples)
+
+  def wait(self) -> None:
+    """Waits for the figure being drawn; raises what drawing it raised."""
+    if self._drawn is not None:
+      drawn, self._drawn = self._drawn, None
+      drawn.result()
+
+  def close(self) -> None:
+    try:
+      self.wait()
+    finally:
+      self._drawer.shutdown()

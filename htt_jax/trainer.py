@@ -245,6 +245,8 @@ def train(cfg, workdir) -> dict:
     finally:
       ckpt.close()
       writer.close()
+      if recon is not None:
+        recon.close()
   summary["end_step"] = step
   if step >= cfg.total_steps:
     if primary:
