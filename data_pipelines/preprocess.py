@@ -17,8 +17,8 @@ cv2.setNumThreads(1)
 
 def _resize(spec: SensorSpec, frames: np.ndarray, image_size: int | None,
             out: np.ndarray | None = None) -> np.ndarray:
-  """float32 copy of optical frames [T, H, W, 3] (or one frame [H, W, 3]) at image_size^2, or of
-  taxel frames as they are."""
+  """A float32 copy (into `out` if given) of optical frames [T, H, W, 3], or of one frame
+  [H, W, 3], resized to image_size x image_size; of taxel frames [T, C] as they are."""
   if spec.is_optical:
     if frames.ndim not in (3, 4):
       raise ValueError(f"sensor {spec.name!r}: optical window must be [T, H, W, 3], got {frames.shape}")
@@ -74,12 +74,12 @@ def preprocess_window(spec: SensorSpec, frames: np.ndarray, reference: np.ndarra
 
   Computes `(resize(frames - reference) - mean) / std` in float32, as
   `resize(frames) / std - (resize(reference) + mean) / std`: resizing is linear, so the two are
-  equal up to float32 rounding (~1e-6 of the result), and the second form lets a reader compute
-  the reference term once per episode (`reference_offset`) and apply it with `preprocess_frames`
-  (about half the work per window). Everything is float32 before resizing, so no precision is
-  lost to rounding. Optical frames are resized to a square `image_size` x `image_size` (the whole
-  gel, aspect ratio not kept) with area averaging when shrinking (no aliasing) and bilinear
-  interpolation when enlarging.
+  equal up to float32 rounding (a few ulps of 255 / std), and the second form lets a reader
+  compute the reference term once per episode (`reference_offset`) and apply it with
+  `preprocess_frames` (about half the work per window). Frames become float32 before they are
+  resized (no rounding to integers). Optical frames are resized to a square `image_size` x
+  `image_size` (the whole gel, aspect ratio not kept) with area averaging when shrinking (no
+  aliasing) and bilinear interpolation when enlarging.
 
   Args:
     spec: the sensor.
