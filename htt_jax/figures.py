@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
-import os
+import io
 from pathlib import Path
 
 import jax
@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from htt_jax import tokenizers
+from htt_jax.probe_report import write_bytes_atomic
 from htt_jax.model import HTT
 
 
@@ -76,12 +77,9 @@ def save_reconstructions(path, model: HTT, results: dict, step: int, samples: in
       ax.set_yticks([])
   fig.suptitle(f"MAE reconstructions at step {step}")
   fig.tight_layout()
-  path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  fig.savefig(tmp, dpi=80, format="png")
-  os.replace(tmp, path)
-  return path
+  png = io.BytesIO()
+  fig.savefig(png, dpi=80, format="png")
+  return write_bytes_atomic(path, png.getvalue())
 
 
 def save_loss_curves(path, records: list[dict]) -> Path | None:
@@ -123,10 +121,11 @@ def reconstruct_fn(model: HTT):
 class TrainingReconstructions:
   """The trainer's reconstruction figures of the first `samples` windows of each sensor.
 
-  The jitted function is compiled ahead of time on a background thread from the moment this is
-  made (while the train step compiles), so the first figure does not stall the training loop
-  for a compilation, and figures are drawn on another background thread while training goes on
-  (one at a time; `close` waits for the last). Inputs are replicated, so any mesh works.
+  One background thread does the slow parts in order: first it compiles the jitted function
+  (ahead of time, from the moment this is made, while the train step compiles), so the first
+  figure does not stall the training loop for a compilation; then it draws each figure while
+  training goes on (one at a time; `close` waits for the last). Inputs are replicated, so any
+  mesh works.
   """
 
   def __init__(self, model: HTT, abstract_params, replicated, samples: int = 2):
@@ -136,10 +135,9 @@ class TrainingReconstructions:
          for s in sensors}
     key = jax.eval_shape(lambda: jax.random.key(0))
     key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated)
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-compile")
-    self._compiled = pool.submit(lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
-    pool.shutdown(wait=False)  # the thread ends after the compilation; result() waits for it
-    self._drawer = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figure-draw")
+    self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figures")
+    self._compiled = self._worker.submit(
+        lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
     self._drawn: concurrent.futures.Future | None = None
 
   def save(self, path, params, x_by_sensor: dict, rng, step: int) -> None:
@@ -147,11 +145,11 @@ class TrainingReconstructions:
     `path` in the background (after the previous figure is done)."""
     x = {s: jax.device_put(np.asarray(v[:self.samples]), self.replicated) for s, v in x_by_sensor.items()}
     results = jax.device_get(self._compiled.result()(params, x, jax.device_put(rng, self.replicated)))
-    self.wait()
-    self._drawn = self._drawer.submit(save_reconstructions, path, self.model, results, step,
+    self._wait_drawn()
+    self._drawn = self._worker.submit(save_reconstructions, path, self.model, results, step,
                                       self.samples)
 
-  def wait(self) -> None:
+  def _wait_drawn(self) -> None:
     """Waits for the figure being drawn; raises what drawing it raised."""
     if self._drawn is not None:
       drawn, self._drawn = self._drawn, None
@@ -159,6 +157,6 @@ class TrainingReconstructions:
 
   def close(self) -> None:
     try:
-      self.wait()
+      self._wait_drawn()
     finally:
-      self._drawer.shutdown()
+      self._worker.shutdown()

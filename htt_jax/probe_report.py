@@ -23,22 +23,22 @@ METRIC_LABELS = {
 }
 
 
-def write_json_atomic(path, obj) -> Path:
+def write_bytes_atomic(path, data: bytes) -> Path:
+  """Writes `data` to a temporary sibling and renames it to `path`: readers see old or new."""
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+  tmp.write_bytes(data)
   os.replace(tmp, path)
   return path
 
 
 def write_text_atomic(path, text: str) -> Path:
-  path = Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(text)
-  os.replace(tmp, path)
-  return path
+  return write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_json_atomic(path, obj) -> Path:
+  return write_text_atomic(path, json.dumps(obj, indent=1, default=_json_default))
 
 
 def _json_default(o):
