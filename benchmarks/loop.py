@@ -64,9 +64,9 @@ class _ProbedStep:
   def __init__(self, fn, probe_at: set[int], repeats: int, phase_of):
     self.fn, self.probe_at, self.repeats, self.phase_of = fn, probe_at, repeats, phase_of
     self.calls, self.cpu = [], []  # entry of call c (= dispatch of step c + 1), before any probe
-    self.resume, self.resume_cpu = {}, {}  # end of the probe at call c
-    self.probes = {}  # call c -> (phase, wall s/step, cpu s/step)
-    self.steal = {}  # call c -> steal_seconds() at the probe
+    # call c -> {phase, wall_s and cpu_s per bare step, steal_s at the probe's start,
+    #            resume_s and resume_cpu_s: clocks when the probe ended}
+    self.probes = {}
 
   def __call__(self, state, batch, key):
     import jax
@@ -76,7 +76,7 @@ class _ProbedStep:
     self.calls.append(time.perf_counter())
     self.cpu.append(time.process_time())
     if c in self.probe_at:
-      self.steal[c] = steal_seconds()
+      steal = steal_seconds()
       probe = jax.tree.map(jnp.copy, state)
       probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
       jax.block_until_ready(probe)
@@ -87,9 +87,10 @@ class _ProbedStep:
         jax.block_until_ready((probe, metrics))
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
-      self.probes[c] = (self.phase_of(c), statistics.median(walls), statistics.median(cpus))
       del probe
-      self.resume[c], self.resume_cpu[c] = time.perf_counter(), time.process_time()
+      self.probes[c] = {"phase": self.phase_of(c), "wall_s": statistics.median(walls),
+                        "cpu_s": statistics.median(cpus), "steal_s": steal,
+                        "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time()}
     return self.fn(state, batch, key)
 
 
@@ -160,17 +161,17 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
     t_end = time.perf_counter()
   step = wrapped[0]
 
-  def pure(s, kind, ends):  # the bare step's time for step index s, from the probes `ends`
-    k = 1 if kind == "wall" else 2
-    same = [step.probes[e][k] for e in ends if step.probes[e][0] == phase_of(s)]
+  probe = step.probes
+
+  def pure(s, key, ends):  # the bare step's time (key wall_s / cpu_s) for step index s
+    same = [probe[e][key] for e in ends if probe[e]["phase"] == phase_of(s)]
     if not same:
-      nearest = min((e for e in step.probes if step.probes[e][0] == phase_of(s)),
-                    key=lambda e: abs(e - s))
-      same = [step.probes[nearest][k]]
+      nearest = min((e for e in probe if probe[e]["phase"] == phase_of(s)), key=lambda e: abs(e - s))
+      same = [probe[nearest][key]]
     return sum(same) / len(same)
 
-  median_probe = {ph: statistics.median(w for p, w, _ in step.probes.values() if p == ph)
-                  for ph in {p for p, _, _ in step.probes.values()}}
+  median_probe = {ph: statistics.median(r["wall_s"] for r in probe.values() if r["phase"] == ph)
+                  for ph in {r["phase"] for r in probe.values()}}
 
   windows = []
   for a, b in zip(probes[:-1], probes[1:]):
@@ -178,10 +179,11 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
               if every and any(s % every == 0 for s in range(a + 1, b + 1))]
     windows.append({
         "steps": [a, b], "events": events,
-        "loop_s": step.calls[b] - step.resume[a], "loop_cpu_s": step.cpu[b] - step.resume_cpu[a],
-        "pure_s": sum(pure(s, "wall", (a, b)) for s in range(a, b)),
-        "pure_cpu_s": sum(pure(s, "cpu", (a, b)) for s in range(a, b)),
-        "steal_s": None if step.steal[a] is None else step.steal[b] - step.steal[a]})
+        "loop_s": step.calls[b] - probe[a]["resume_s"],
+        "loop_cpu_s": step.cpu[b] - probe[a]["resume_cpu_s"],
+        "pure_s": sum(pure(s, "wall_s", (a, b)) for s in range(a, b)),
+        "pure_cpu_s": sum(pure(s, "cpu_s", (a, b)) for s in range(a, b)),
+        "steal_s": None if probe[a]["steal_s"] is None else probe[b]["steal_s"] - probe[a]["steal_s"]})
 
   def total(key, ws):
     return sum(w[key] for w in ws)
@@ -195,7 +197,7 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
       "window_steps": [probes[0], probes[-1]], "window_phases": {"mae": n - n_align, "align": n_align},
       "checkpoint_every": cfg.checkpoint_every, "log_every": cfg.log_every,
       "figure_every": cfg.figure_every, "probe_every": probe_every, "probe_repeats": probe_repeats,
-      "probes": {str(c): {"phase": p, "wall_s": w, "cpu_s": u} for c, (p, w, u) in step.probes.items()},
+      "probes": {str(c): {k: r[k] for k in ("phase", "wall_s", "cpu_s")} for c, r in probe.items()},
       "loop_s_per_step": loop_s / n, "loop_samples_per_s": cfg.batch_size * n / loop_s,
       "pure_s_per_step_mix": pure_s / n, "pure_samples_per_s_mix": cfg.batch_size * n / pure_s,
       "loop_efficiency": pure_s / loop_s, "loop_overhead_frac": 1.0 - pure_s / loop_s,
