@@ -84,13 +84,8 @@ def _wait(proc, ready, what, timeout=600.0, poll=0.002) -> None:
 
 def _state(workdir, step):
   """(state leaves by path as numpy, Grain iterator state) of checkpoint `step`."""
-  import jax
-  import orbax.checkpoint as ocp
-  manager = ocp.CheckpointManager(workdir / "checkpoints",
-                                  options=ocp.CheckpointManagerOptions(read_only=True))
-  state = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore()))["state"]
-  manager.close()
-  leaves = {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(state)}
+  from htt_jax import checkpointing
+  leaves = checkpointing.read_leaves(workdir, step)
   data = json.loads((workdir / "checkpoints" / str(step) / "data" / "process_0-of-1.json").read_text())
   return leaves, data
 
