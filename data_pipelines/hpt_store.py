@@ -724,21 +724,40 @@ class HPTDataset:
       keep &= self._w_first_frame[:, j] >= 0
     return np.flatnonzero(keep).astype(np.int64)
 
+  def frame_rows(self, sensor: str, window_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(shard index, first row in the shard's `sensor` frames) of each window."""
+    j = self._check_sensors([sensor])[0]
+    ids = np.asarray(window_ids, np.int64).reshape(-1)
+    first = self._w_first_frame[ids, j]
+    if np.any(first < 0):
+      w = int(ids[np.argmax(first < 0)])
+      raise KeyError(f"window {w} (episode {self.episode_ids[self._w_episode[w]]!r}) has no "
+                     f"sensor {sensor!r}")
+    return self._w_shard[ids], first
+
+  def stream_bytes(self, sensor: str) -> int:
+    """Bytes of all of `sensor`'s frames in the dataset."""
+    row = int(np.prod(self.frame_shapes[sensor])) * self.dtypes[sensor].itemsize
+    return row * sum(frames.get(sensor, 0) for frames in self._shard_frames)
+
+  def read_stream(self, shard: int, sensor: str) -> np.ndarray:
+    """Every frame [rows, *frame_shape] of `sensor` in shard `shard`, in one read."""
+    path, store = self._array(int(shard), sensor, "frames")
+    try:
+      return store.read().result()
+    except ValueError as e:
+      raise StoreError(f"{path}: cannot read the stream: {e}") from None
+
   def read_frames(self, sensor: str, window_ids: Sequence[int]) -> np.ndarray:
     """Raw frames [n, T, *frame_shape] of `sensor` for each window; reads run concurrently."""
-    j = self._check_sensors([sensor])[0]
+    shards, firsts = self.frame_rows(sensor, window_ids)
     fpw = self.sensor_specs[sensor].frames_per_window
-    ids = np.asarray(window_ids, np.int64).reshape(-1)
-    out = np.empty((len(ids), fpw) + self.frame_shapes[sensor], self.dtypes[sensor])
+    out = np.empty((len(shards), fpw) + self.frame_shapes[sensor], self.dtypes[sensor])
     pending = []
     # One ts.Batch lets tensorstore coalesce the reads that hit the same shard file.
     with ts.Batch() as batch:
-      for w in ids:
-        first = int(self._w_first_frame[w, j])
-        if first < 0:
-          raise KeyError(f"window {w} (episode {self.episode_ids[self._w_episode[w]]!r}) has no "
-                         f"sensor {sensor!r}")
-        path, store = self._array(int(self._w_shard[w]), sensor, "frames")
+      for shard, first in zip(shards.tolist(), firsts.tolist()):
+        path, store = self._array(shard, sensor, "frames")
         pending.append((path, store, first, store[first:first + fpw].read(batch=batch)))
     for n, (path, store, first, fut) in enumerate(pending):
       try:

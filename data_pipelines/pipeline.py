@@ -33,6 +33,12 @@ from htt_jax.sensors import pair_name
 # ~50 kB each, every pretraining episode fits in ~50 MB).
 REFERENCE_CACHE_BYTES = 256 * 2**20
 
+# A sensor whose frames, all shards together, take at most this many bytes is kept whole in memory
+# per process, one array per shard read once (HPT-sim small: xela 24 MB, tac02 74 MB; its optical
+# streams, ~0.5 GB each, are read window by window): a window then costs a numpy gather instead of
+# a tensorstore read (~80 us of CPU each, most of a taxel batch's reading).
+STREAM_CACHE_BYTES = 128 * 2**20
+
 # augment(sample, rng) -> sample, sample = {sensor: float32 preprocessed window} of one paired
 # sample (pretraining) or {"x": window} (probes); called per sample with a generator that
 # depends only on (seed, batch index), so augmented batches are reproducible and resumable.
@@ -93,6 +99,7 @@ class _Reader:
     self.image_size = image_size
     self._refs: collections.OrderedDict = collections.OrderedDict()  # key -> reference term
     self._ref_bytes = 0
+    self._streams: dict = {}  # (sensor, shard) -> all frames, for sensors under STREAM_CACHE_BYTES
 
   def __getstate__(self):
     return {"dataset": self.dataset, "image_size": self.image_size}
@@ -116,12 +123,27 @@ class _Reader:
       self._ref_bytes -= self._refs.popitem(last=False)[1].nbytes
     return found
 
+  def _frames(self, sensor: str, ids: np.ndarray) -> np.ndarray:
+    """Raw frames [n, T, ...] of the windows, as `HPTDataset.read_frames`."""
+    ds = self.dataset
+    if ds.stream_bytes(sensor) > STREAM_CACHE_BYTES:
+      return ds.read_frames(sensor, ids)
+    shards, first = ds.frame_rows(sensor, ids)
+    rows = first[:, None] + np.arange(ds.sensor_specs[sensor].frames_per_window)
+    out = np.empty(rows.shape + ds.frame_shapes[sensor], ds.dtypes[sensor])
+    for shard in np.unique(shards).tolist():
+      if (sensor, shard) not in self._streams:
+        self._streams[sensor, shard] = ds.read_stream(shard, sensor)
+      here = shards == shard
+      out[here] = self._streams[sensor, shard][rows[here]]
+    return out
+
   def sensor_batch(self, sensor: str, ids: np.ndarray) -> np.ndarray:
     """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n], in one
     `ALIGNMENT`-aligned array; equal to `preprocess_window` of each window, bit for bit."""
     ds = self.dataset
     ids = np.asarray(ids, np.int64)
-    frames = ds.read_frames(sensor, ids)
+    frames = self._frames(sensor, ids)
     offsets = self._offsets(sensor, ids)
     spec, (_, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
     out = aligned_empty((len(ids), frames.shape[1]) + offsets[0].shape, np.float32)
