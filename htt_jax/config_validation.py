@@ -188,6 +188,7 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "keep_checkpoints", 1)
   _int(cfg, "figure_every", 0)
   _int(cfg, "data.worker_count", 0)
+  _int(cfg, "data.read_threads", 1)
   _int(cfg, "data.prefetch", 0)
   _check_mesh(cfg, num_devices)
   if not _get(cfg, "data.root"):

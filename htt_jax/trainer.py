@@ -187,7 +187,8 @@ def train(cfg, workdir) -> dict:
   data_iter = iter(pipeline.pretrain_dataset(
       root, pairs=cfg.pairs, batch_size=cfg.batch_size, image_size=cfg.model.image_size,
       seed=cfg.seed, process_index=jax.process_index(), process_count=jax.process_count(),
-      worker_count=cfg.data.worker_count, prefetch=max(cfg.data.prefetch, 1)))
+      worker_count=cfg.data.worker_count, read_threads=cfg.data.read_threads,
+      prefetch=max(cfg.data.prefetch, 1)))
   ckpt = checkpointing.Checkpointer(workdir, keep=cfg.keep_checkpoints)
   state, how = restore_or_init(cfg, ckpt, abstract, init_fn, data_iter)
   start = int(state.step)

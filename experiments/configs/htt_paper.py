@@ -50,6 +50,9 @@ def get_config(arg=None):
   c.data.preset = "large"  # simulator preset generated when data.root is empty
   c.data.cache_dir = "~/.cache/htt_jax"
   c.data.worker_count = 0  # Grain worker processes
+  # Grain threads reading in each process: one reads ~30 CPU-default batches/s here, ~20x what the
+  # step takes, and a second on the same 2 cores added ~10 ms of CPU per batch (contention).
+  c.data.read_threads = 1
   c.data.prefetch = 2  # batches prefetched onto the devices
 
   # Mesh axes: ("data", -1) takes every device; ("fsdp", n) shards parameters n ways.
