@@ -26,7 +26,9 @@ cannot move. The loop resumes
 after a probe with a full prefetch buffer; that favours the loop by at most `prefetch` batches of
 input work per window (~0.2 % of a 50-step CPU-default window). Each window also reports the
 CPU time the hypervisor gave to other guests meanwhile (`steal_s`, from /proc/stat): on a shared
-virtual machine that is time neither the loop nor the step had.
+virtual machine that is time neither the loop nor the step had. And it splits each window's CPU
+time by thread group (`threads_cpu_s`: XLA's compute threads, the loop's main thread, tensorstore's
+pool, other Python threads, threads that ended), which says where the CPU outside the step went.
 
 Data: `--data_root`, else the cached simulated `small` set (~/.cache/htt_jax/hpt-sim-small-seed0)
 if it exists, else a `tiny` set simulated into a temporary folder (the benchmark never generates
@@ -40,6 +42,7 @@ import os
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -55,6 +58,27 @@ def steal_seconds() -> float | None:
     return int(fields[8]) / os.sysconf("SC_CLK_TCK")
   except (OSError, IndexError, ValueError):
     return None
+
+
+def thread_cpu_seconds() -> dict[str, float]:
+  """This process's CPU time so far by thread group (Linux /proc): "xla" (XLA's compute threads),
+  "main" (the training loop's thread), "tensorstore" (its I/O and decode pool), "other" (Python
+  threads: Grain's readers and prefetch, Orbax, figures) and "exited" (threads gone since)."""
+  tick = os.sysconf("SC_CLK_TCK")
+  main = threading.main_thread().native_id
+  out = dict.fromkeys(("xla", "main", "tensorstore", "other"), 0.0)
+  for tid in os.listdir("/proc/self/task"):
+    try:
+      with open(f"/proc/self/task/{tid}/stat") as f:
+        stat = f.read()
+    except OSError:  # the thread ended meanwhile
+      continue
+    name, fields = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
+    group = ("main" if int(tid) == main else "xla" if name.startswith("tf_XLA")
+             else "tensorstore" if name.startswith("ts_") else "other")
+    out[group] += (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+  out["exited"] = max(time.process_time() - sum(out.values()), 0.0)
+  return out
 
 
 class _ProbedStep:
@@ -76,7 +100,7 @@ class _ProbedStep:
     self.calls.append(time.perf_counter())
     self.cpu.append(time.process_time())
     if c in self.probe_at:
-      steal = steal_seconds()
+      steal, threads = steal_seconds(), thread_cpu_seconds()
       probe = jax.tree.map(jnp.copy, state)
       probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
       jax.block_until_ready(probe)
@@ -90,6 +114,7 @@ class _ProbedStep:
       del probe
       self.probes[c] = {"phase": self.phase_of(c), "wall_s": statistics.median(walls),
                         "cpu_s": statistics.median(cpus), "steal_s": steal,
+                        "threads_cpu_s": threads, "resume_threads_cpu_s": thread_cpu_seconds(),
                         "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time()}
     return self.fn(state, batch, key)
 
@@ -183,7 +208,9 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
         "loop_cpu_s": step.cpu[b] - probe[a]["resume_cpu_s"],
         "pure_s": sum(pure(s, "wall_s", (a, b)) for s in range(a, b)),
         "pure_cpu_s": sum(pure(s, "cpu_s", (a, b)) for s in range(a, b)),
-        "steal_s": None if probe[a]["steal_s"] is None else probe[b]["steal_s"] - probe[a]["steal_s"]})
+        "steal_s": None if probe[a]["steal_s"] is None else probe[b]["steal_s"] - probe[a]["steal_s"],
+        "threads_cpu_s": {k: v - probe[a]["resume_threads_cpu_s"][k]
+                          for k, v in probe[b]["threads_cpu_s"].items()}})
 
   def total(key, ws):
     return sum(w[key] for w in ws)
