@@ -103,13 +103,15 @@ def _read_leaves(manager: ocp.CheckpointManager, step: int, layout: list[dict],
   if missing:
     raise CheckpointMismatch(f"{where}: {len(missing)} leaves of the train state are not in the "
                              f"checkpoint, e.g. {missing[:3]}")
+  spell = lambda shape, dtype: f"{list(shape)} {np.dtype(dtype).name}"
   different = [p for p, t in targets.items() if t is not None and
-               (tuple(entries[p]["shape"]) != tuple(t.shape) or entries[p]["dtype"] != np.dtype(t.dtype).name)]
+               spell(entries[p]["shape"], entries[p]["dtype"]) != spell(t.shape, t.dtype)]
   if different:
     p = different[0]
-    raise CheckpointMismatch(f"{where}: {len(different)} leaves differ in shape or dtype, e.g. {p}: "
-                             f"checkpoint {entries[p]['shape']} {entries[p]['dtype']}, train state "
-                             f"{list(targets[p].shape)} {np.dtype(targets[p].dtype).name}")
+    raise CheckpointMismatch(
+        f"{where}: {len(different)} leaves differ in shape or dtype, e.g. {p}: checkpoint "
+        f"{spell(entries[p]['shape'], entries[p]['dtype'])}, train state "
+        f"{spell(targets[p].shape, targets[p].dtype)}")
   sizes = {}
   for e in layout:
     if "buffer" in e:
@@ -229,8 +231,8 @@ def restore_params(source, abstract_params, *, where: str):
     target = {k: abstract_params[k] for k in _groups(meta["param_shapes"]) & set(abstract_params)}
     paths = [".params" + jax.tree_util.keystr(p)
              for p, _ in jax.tree_util.tree_leaves_with_path(target)]
-    leaves = _read_leaves(manager, step, meta.get("layout"), dict(zip(paths, jax.tree.leaves(target))),
-                          f"{where} ({directory / str(step)})")
+    leaves = _read_leaves(manager, step, meta.get("layout"),
+                          dict(zip(paths, jax.tree.leaves(target))), f"{where} ({directory / str(step)})")
     manager.close()
     found = jax.tree_util.tree_unflatten(jax.tree.structure(target), [leaves[p] for p in paths])
   found = {k: v for k, v in found.items() if k in abstract_params}
