@@ -25,7 +25,7 @@ import grain
 import numpy as np
 
 from data_pipelines import hpt_store
-from data_pipelines.preprocess import preprocess_frames, reference_offset
+from data_pipelines.preprocess import inverse_std, preprocess_frames, reference_offset
 from htt_jax.sensors import pair_name
 
 # Reference terms kept per process (bytes; oldest dropped first): one per (shard, sensor,
@@ -99,7 +99,8 @@ class _Reader:
     self.image_size = image_size
     self._refs: collections.OrderedDict = collections.OrderedDict()  # key -> reference term
     self._ref_bytes = 0
-    self._streams: dict = {}  # (sensor, shard) -> all frames, for sensors under STREAM_CACHE_BYTES
+    self._whole = {s for s in dataset.sensor_names if dataset.stream_bytes(s) <= STREAM_CACHE_BYTES}
+    self._streams: dict = {}  # (sensor, shard) -> all frames, for the sensors in self._whole
 
   def __getstate__(self):
     return {"dataset": self.dataset, "image_size": self.image_size}
@@ -126,7 +127,7 @@ class _Reader:
   def _frames(self, sensor: str, ids: np.ndarray) -> np.ndarray:
     """Raw frames [n, T, ...] of the windows, as `HPTDataset.read_frames`."""
     ds = self.dataset
-    if ds.stream_bytes(sensor) > STREAM_CACHE_BYTES:
+    if sensor not in self._whole:
       return ds.read_frames(sensor, ids)
     shards, first = ds.frame_rows(sensor, ids)
     rows = first[:, None] + np.arange(ds.sensor_specs[sensor].frames_per_window)
@@ -147,8 +148,9 @@ class _Reader:
     offsets = self._offsets(sensor, ids)
     spec, (_, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
     out = aligned_empty((len(ids), frames.shape[1]) + offsets[0].shape, np.float32)
+    inv_std = inverse_std(std, offsets[0].shape)
     for f, offset, o in zip(frames, offsets, out):
-      preprocess_frames(spec, f, offset, std, self.image_size, out=o)
+      preprocess_frames(spec, f, offset, inv_std, self.image_size, out=o)
     return out
 
 

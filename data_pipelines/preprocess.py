@@ -40,6 +40,13 @@ def _resize(spec: SensorSpec, frames: np.ndarray, image_size: int | None,
   return out
 
 
+def inverse_std(std: np.ndarray, frame_shape) -> np.ndarray:
+  """1/std float32 spelled out to a (preprocessed) frame's shape: numpy multiplies two contiguous
+  [H, W, 3] arrays ~8x faster than it broadcasts a 3-vector over them; same products, bit for bit."""
+  inv = (1.0 / np.asarray(std, np.float32)).astype(np.float32)
+  return np.ascontiguousarray(np.broadcast_to(inv, tuple(frame_shape)))
+
+
 def reference_offset(spec: SensorSpec, reference: np.ndarray, mean: np.ndarray, std: np.ndarray,
                      image_size: int | None) -> np.ndarray:
   """`(resize(reference) + mean) / std` float32: what `preprocess_frames` subtracts; one per
@@ -50,23 +57,22 @@ def reference_offset(spec: SensorSpec, reference: np.ndarray, mean: np.ndarray, 
                      f"{len(mean)}/{len(std)}")
   ref = _resize(spec, reference, image_size) if spec.is_optical else reference.astype(np.float32)
   ref += np.asarray(mean, np.float32)
-  ref *= (1.0 / np.asarray(std, np.float32)).astype(np.float32)
+  ref *= inverse_std(std, ref.shape)
   return ref
 
 
-def preprocess_frames(spec: SensorSpec, frames: np.ndarray, offset: np.ndarray, std: np.ndarray,
-                      image_size: int | None, out: np.ndarray | None = None) -> np.ndarray:
-  """`resize(frames) / std - offset` in float32 (into `out` if given), `offset` from
-  `reference_offset`: the same result as `preprocess_window`, bit for bit."""
+def preprocess_frames(spec: SensorSpec, frames: np.ndarray, offset: np.ndarray,
+                      inv_std: np.ndarray, image_size: int | None,
+                      out: np.ndarray | None = None) -> np.ndarray:
+  """`resize(frames) * inv_std - offset` in float32 (into `out` if given), `offset` from
+  `reference_offset` and `inv_std` from `inverse_std` (both per sensor frame shape, so a reader
+  computes them once): the same result as `preprocess_window`, bit for bit."""
   frames = np.asarray(frames)
   x = _resize(spec, frames, image_size, out)
   if x.shape[1:] != offset.shape:
     raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and reference {offset.shape} "
                      f"differ in frame shape (after resizing)")
-  # 1/std spelled out to the frame's shape: numpy multiplies two contiguous [H, W, 3] arrays
-  # ~8x faster than it broadcasts a 3-vector over them.
-  x *= np.ascontiguousarray(np.broadcast_to(
-      (1.0 / np.asarray(std, np.float32)).astype(np.float32), offset.shape))
+  x *= inv_std
   x -= offset
   return x
 
@@ -101,5 +107,5 @@ def preprocess_window(spec: SensorSpec, frames: np.ndarray, reference: np.ndarra
   if frames.shape[1:] != reference.shape:
     raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and reference {reference.shape} "
                      f"differ in frame shape")
-  return preprocess_frames(spec, frames, reference_offset(spec, reference, mean, std, image_size),
-                           std, image_size)
+  offset = reference_offset(spec, reference, mean, std, image_size)
+  return preprocess_frames(spec, frames, offset, inverse_std(std, offset.shape), image_size)
