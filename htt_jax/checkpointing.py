@@ -68,7 +68,7 @@ def pack(state) -> tuple[dict, list[dict]]:
   "offset" (elements) or "alone". Blocks until the state is computed (the copy is made before
   the next step may donate its buffers).
   """
-  layout, parts, sizes, alone = [], {}, {}, {}
+  layout, parts, sizes, alone, replicated = [], {}, {}, {}, None
   for i, (path, x) in enumerate(jax.tree_util.tree_leaves_with_path(state)):
     entry = {"path": jax.tree_util.keystr(path), "shape": list(x.shape),
              "dtype": np.dtype(x.dtype).name}
@@ -77,13 +77,13 @@ def pack(state) -> tuple[dict, list[dict]]:
       entry.update(buffer=dtype, offset=sizes.get(dtype, 0))
       sizes[dtype] = entry["offset"] + x.size
       parts.setdefault(dtype, []).append(np.asarray(x.addressable_data(0)).reshape(-1))
+      replicated = x.sharding
     else:
       entry["alone"] = f"{i:05d}"
       alone[entry["alone"]] = x
     layout.append(entry)
   tree = {"alone": alone} if alone else {}
   if parts:
-    replicated = next(x.sharding for x in jax.tree.leaves(state) if x.sharding.is_fully_replicated)
     buffers = {dtype: np.concatenate(part) for dtype, part in parts.items()}
     tree["buffers"] = {dtype: jax.make_array_from_callback(b.shape, replicated,
                                                            lambda index, b=b: b[index])
