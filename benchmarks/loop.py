@@ -257,7 +257,7 @@ def _define_flags():
 
 
 def main(_):
-  from benchmarks.step import write_json_atomic
+  from htt_jax.probe_report import write_json_atomic
 
   f = flags.FLAGS
   load = round(os.getloadavg()[0], 2)

@@ -157,7 +157,7 @@ def main(argv=None):
       json.dump(run_point(args), f)
     return 0
 
-  from benchmarks.step import write_json_atomic
+  from htt_jax.probe_report import write_json_atomic
 
   os.makedirs(args.out_dir, exist_ok=True)
   common = dict(steps=args.steps, warmup=args.warmup)

@@ -28,7 +28,6 @@ import os
 import resource
 import statistics
 import sys
-import tempfile
 import time
 
 from absl import app, flags
@@ -202,15 +201,6 @@ def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(5
   return res
 
 
-def write_json_atomic(path: str, obj) -> None:
-  path = os.path.abspath(path)
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-  with os.fdopen(fd, "w") as f:
-    json.dump(obj, f, indent=1)
-  os.replace(tmp, path)
-
-
 def _summary_lines(res: dict) -> list[str]:
   lines = [f"compile {res['compile_s']:.1f} s | batch {res['batch_size']} | {res['dtype_mm']} | "
            f"peak {res.get('peak_gflops') or float('nan'):.1f} GFLOP/s | load "
@@ -239,13 +229,15 @@ def _define_flags():
 
 
 def main(_):
+  from htt_jax import probe_report
+
   f = flags.FLAGS
   cfg = f.config
   res = {"config": config_flags.get_config_filename(f["config"]), "overrides": sys.argv[1:]}
   res.update(benchmark(cfg, steps=f.steps, warmup=f.warmup, phases=tuple(f.phases),
                        peak_sizes=tuple(int(s) for s in f.peak_sizes), with_peak=f.peak))
   if f.out:
-    write_json_atomic(f.out, res)
+    probe_report.write_json_atomic(f.out, res)
   if f.json:
     print(json.dumps(res, indent=1))
   else:

@@ -214,7 +214,7 @@ def _define_flags():
 
 
 def main(_):
-  from benchmarks.step import write_json_atomic
+  from htt_jax.probe_report import write_json_atomic
 
   f = flags.FLAGS
   res = profile(f.config, phase=f.phase, steps=f.steps, top=f.top)
