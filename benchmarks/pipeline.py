@@ -14,7 +14,9 @@ cache, as on a machine whose dataset fits in memory.
 
 Reported per (preset, workers): batches/s, paired samples/s and CPU milliseconds of this process
 per batch over --batches batches after --warmup batches (worker start-up and first reads
-excluded).
+excluded; `warmup_s` is their time, which includes the reader's one-time fill of its stream
+cache, see `data_pipelines.pipeline.STREAM_CACHE_BYTES`; --cache_mib 0 reads every window from the
+store).
 """
 
 from __future__ import annotations
@@ -86,15 +88,18 @@ def build_synthetic(root, episodes, seconds, stored_hw):
   return time.perf_counter() - t0
 
 
-def measure(root, preset, workers, batches, warmup, read_threads):
+def measure(root, preset, workers, batches, warmup, read_threads, cache_bytes):
   batch_size, image_size, prefetch, _ = PRESETS[preset]
   ds = pipeline.pretrain_dataset(root, pairs=sensors.PAIRS, batch_size=batch_size,
                                  image_size=image_size, seed=0, worker_count=workers,
-                                 read_threads=read_threads, prefetch=prefetch)
+                                 read_threads=read_threads, prefetch=prefetch,
+                                 cache_bytes=cache_bytes)
   it = iter(ds)
   try:
+    t0 = time.perf_counter()
     for _ in range(warmup):
       next(it)
+    warmup_s = time.perf_counter() - t0
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(batches):
       batch = next(it)
@@ -104,11 +109,13 @@ def measure(root, preset, workers, batches, warmup, read_threads):
   shapes = {p: {s: list(v.shape) for s, v in g.items()} for p, g in batch.items()}
   del batch
   return {"preset": preset, "workers": workers, "read_threads": read_threads,
-          "batch_size": batch_size, "image_size": image_size, "batches": batches,
+          "cache_bytes": cache_bytes, "batch_size": batch_size, "image_size": image_size, "batches": batches,
           "batches_per_s": round(batches / dt, 3), "samples_per_s": round(batches * batch_size / dt, 1),
           # CPU seconds of this process per batch (all its threads; worker processes not counted):
           # what the input costs a training step that shares the cores with it.
           "cpu_ms_per_batch": round(cpu / batches * 1e3, 2),
+          # the warm-up batches, including the reader's one-time fill of its stream cache
+          "warmup_batches": warmup, "warmup_s": round(warmup_s, 2),
           "shapes": shapes}
 
 
@@ -120,6 +127,8 @@ def main(argv=None):
   parser.add_argument("--read_threads", type=int, default=2)
   parser.add_argument("--batches", type=int, default=30, help="timed batches (paper: a third)")
   parser.add_argument("--warmup", type=int, default=3)
+  parser.add_argument("--cache_mib", type=int, default=pipeline.STREAM_CACHE_BYTES // 2**20,
+                      help="the reader's stream cache per process (0: read every window)")
   parser.add_argument("--episodes", type=int, default=24, help="synthetic episodes (half per pair)")
   parser.add_argument("--seconds", type=float, default=3.0, help="synthetic episode length")
   args = parser.parse_args(argv)
@@ -137,7 +146,8 @@ def main(argv=None):
       for workers in (int(w) for w in args.workers.split(",")):
         n = args.batches if preset.startswith("cpu") else max(3, args.batches // 3)
         load = os.getloadavg()[0]
-        results.append({**measure(root, preset, workers, n, args.warmup, args.read_threads),
+        results.append({**measure(root, preset, workers, n, args.warmup, args.read_threads,
+                                args.cache_mib * 2**20),
                         "stored_hw": list(hpt_store.open_dataset(root).frame_shapes["gsmini"][:2]),
                         "load_avg_1min_before": round(load, 2)})
         print(json.dumps(results[-1]), file=sys.stderr, flush=True)

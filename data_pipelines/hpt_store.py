@@ -625,7 +625,6 @@ class HPTDataset:
     parts = {k: [] for k in ("shard", "row", "episode", "start_time", "split", "fold", "object_id",
                              "first_frame", "reference", "wrench", "slip")}
     self.episode_ids: list[str] = []
-    self._shard_frames: list[dict[str, int]] = []
     episode_base = 0
     for i, name in enumerate(self.shard_names):
       sdir = self.path / "shards" / name
@@ -645,7 +644,6 @@ class HPTDataset:
         # Opening checks the array's own metadata against the manifest (rows, shape, dtype).
         zarr_arrays.open_array(sdir / "streams" / s / "frames", shape_tail=self.frame_shapes[s],
                                dtype=self.dtypes[s], rows=shard["counts"]["frames"][s])
-      self._shard_frames.append(shard["counts"]["frames"])
       W = shard["counts"]["windows"]
       read = lambda k, **e: zarr_arrays.read_all(sdir / "windows" / k, rows=W, **e)
       cols = [col[s] for s in shard["sensors"]]
@@ -734,11 +732,6 @@ class HPTDataset:
       raise KeyError(f"window {w} (episode {self.episode_ids[self._w_episode[w]]!r}) has no "
                      f"sensor {sensor!r}")
     return self._w_shard[ids], first
-
-  def stream_bytes(self, sensor: str) -> int:
-    """Bytes of all of `sensor`'s frames in the dataset."""
-    row = int(np.prod(self.frame_shapes[sensor])) * self.dtypes[sensor].itemsize
-    return row * sum(frames.get(sensor, 0) for frames in self._shard_frames)
 
   def read_stream(self, shard: int, sensor: str) -> np.ndarray:
     """Every frame [rows, *frame_shape] of `sensor` in shard `shard`, in one read."""

@@ -25,7 +25,8 @@ import grain
 import numpy as np
 
 from data_pipelines import hpt_store
-from data_pipelines.preprocess import inverse_std, preprocess_frames, reference_offset
+from data_pipelines.preprocess import (inverse_std, model_frame_shape, preprocess_frames,
+                                      reference_offset, scale_frames)
 from htt_jax.sensors import pair_name
 
 # Reference terms kept per process (bytes; oldest dropped first): one per (shard, sensor,
@@ -33,11 +34,14 @@ from htt_jax.sensors import pair_name
 # ~50 kB each, every pretraining episode fits in ~50 MB).
 REFERENCE_CACHE_BYTES = 256 * 2**20
 
-# A sensor whose frames, all shards together, take at most this many bytes is kept whole in memory
-# per process, one array per shard read once (HPT-sim small: xela 24 MB, tac02 74 MB; its optical
-# streams, ~0.5 GB each, are read window by window): a window then costs a numpy gather instead of
-# a tensorstore read (~80 us of CPU each, most of a taxel batch's reading).
-STREAM_CACHE_BYTES = 128 * 2**20
+# Per process, a reader keeps in memory, for the sensors it can fit in this many bytes (smallest
+# first), every frame its windows use already resized and multiplied by 1/std (`scale_frames`,
+# float32): a window then costs one subtraction of its episode's reference term, instead of a
+# tensorstore read, a decode and a resize (CPU-default batch: ~33 -> ~4 ms of CPU). Each shard is
+# read and scaled once, when a batch first needs it. HPT-sim small pretraining at 64 px: xela 14
+# MB, tac02 43 MB, each optical sensor 708 MB; at the paper's 224 px an optical stream would take
+# 8.7 GB and is read window by window instead. Grain worker processes each hold their own.
+STREAM_CACHE_BYTES = 2 * 2**30
 
 # augment(sample, rng) -> sample, sample = {sensor: float32 preprocessed window} of one paired
 # sample (pretraining) or {"x": window} (probes); called per sample with a generator that
@@ -92,21 +96,59 @@ class WindowSource:
 
 
 class _Reader:
-  """Reads and preprocesses windows of one dataset; one instance per process (picklable)."""
+  """Reads and preprocesses windows of one dataset; one instance per process (picklable).
 
-  def __init__(self, dataset: hpt_store.HPTDataset, image_size: int | None):
-    self.dataset = dataset
-    self.image_size = image_size
+  `windows` maps each sensor the reader serves to the window ids it will be asked for; the
+  streams kept in memory are chosen from them (`STREAM_CACHE_BYTES`).
+  """
+
+  def __init__(self, dataset: hpt_store.HPTDataset, image_size: int | None,
+               windows: dict[str, np.ndarray], cache_bytes: int = STREAM_CACHE_BYTES):
+    self.dataset, self.image_size, self.cache_bytes = dataset, image_size, cache_bytes
+    self._windows = {s: np.asarray(ids, np.int64) for s, ids in windows.items()}
     self._refs: collections.OrderedDict = collections.OrderedDict()  # key -> reference term
     self._ref_bytes = 0
-    self._whole = {s for s in dataset.sensor_names if dataset.stream_bytes(s) <= STREAM_CACHE_BYTES}
-    self._streams: dict = {}  # (sensor, shard) -> all frames, for the sensors in self._whole
+    self._shape = {s: model_frame_shape(dataset.sensor_specs[s], dataset.frame_shapes[s], image_size)
+                   for s in self._windows}
+    self._inv_std = {s: inverse_std(dataset.norm_stats[s][1], self._shape[s]) for s in self._windows}
+    # sensor -> {shard: sorted rows its windows use}, for the sensors whose scaled rows fit
+    self._rows: dict[str, dict[int, np.ndarray]] = {}
+    total = 0
+    for nbytes, sensor, rows in sorted(self._used_rows(s) for s in self._windows):
+      if total + nbytes <= cache_bytes:
+        self._rows[sensor] = rows
+        total += nbytes
+    self._streams: dict = {}  # (sensor, shard) -> (row -> index or -1, scaled rows [n, ...])
 
   def __getstate__(self):
-    return {"dataset": self.dataset, "image_size": self.image_size}
+    return {"dataset": self.dataset, "image_size": self.image_size, "windows": self._windows,
+            "cache_bytes": self.cache_bytes}
 
   def __setstate__(self, state):
-    self.__init__(state["dataset"], state["image_size"])
+    self.__init__(**state)
+
+  def _used_rows(self, sensor: str) -> tuple[int, str, dict[int, np.ndarray]]:
+    """(bytes once scaled, sensor, {shard: rows}) of the frames `sensor`'s windows cover."""
+    shards, first = self.dataset.frame_rows(sensor, self._windows[sensor])
+    rows = first[:, None] + np.arange(self.dataset.sensor_specs[sensor].frames_per_window)
+    used = {int(k): np.unique(rows[shards == k]) for k in np.unique(shards)}
+    frame_bytes = 4 * int(np.prod(self._shape[sensor]))
+    return frame_bytes * sum(len(r) for r in used.values()), sensor, used
+
+  def _stream(self, sensor: str, shard: int) -> tuple[np.ndarray, np.ndarray]:
+    """The scaled frames of `sensor` in `shard` that the windows use, and where each row is
+    among them (-1: not kept)."""
+    if (sensor, shard) not in self._streams:
+      rows = self._rows[sensor].get(shard)
+      if rows is None:  # none of this reader's windows is in the shard
+        self._streams[sensor, shard] = np.zeros(0, np.int64), None
+      else:
+        raw = self.dataset.read_stream(shard, sensor)
+        where = np.full(len(raw), -1, np.int64)
+        where[rows] = np.arange(len(rows))
+        self._streams[sensor, shard] = where, scale_frames(
+            self.dataset.sensor_specs[sensor], raw[rows], self._inv_std[sensor], self.image_size)
+    return self._streams[sensor, shard]
 
   def _offsets(self, sensor: str, ids: np.ndarray) -> list[np.ndarray]:
     """Every window's reference term (`reference_offset`), computed once per episode."""
@@ -124,33 +166,28 @@ class _Reader:
       self._ref_bytes -= self._refs.popitem(last=False)[1].nbytes
     return found
 
-  def _frames(self, sensor: str, ids: np.ndarray) -> np.ndarray:
-    """Raw frames [n, T, ...] of the windows, as `HPTDataset.read_frames`."""
-    ds = self.dataset
-    if sensor not in self._whole:
-      return ds.read_frames(sensor, ids)
-    shards, first = ds.frame_rows(sensor, ids)
-    rows = first[:, None] + np.arange(ds.sensor_specs[sensor].frames_per_window)
-    out = np.empty(rows.shape + ds.frame_shapes[sensor], ds.dtypes[sensor])
-    for shard in np.unique(shards).tolist():
-      if (sensor, shard) not in self._streams:
-        self._streams[sensor, shard] = ds.read_stream(shard, sensor)
-      here = shards == shard
-      out[here] = self._streams[sensor, shard][rows[here]]
-    return out
-
   def sensor_batch(self, sensor: str, ids: np.ndarray) -> np.ndarray:
     """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n], in one
     `ALIGNMENT`-aligned array; equal to `preprocess_window` of each window, bit for bit."""
     ds = self.dataset
     ids = np.asarray(ids, np.int64)
-    frames = self._frames(sensor, ids)
     offsets = self._offsets(sensor, ids)
-    spec, (_, std) = ds.sensor_specs[sensor], ds.norm_stats[sensor]
-    out = aligned_empty((len(ids), frames.shape[1]) + offsets[0].shape, np.float32)
-    inv_std = inverse_std(std, offsets[0].shape)
-    for f, offset, o in zip(frames, offsets, out):
-      preprocess_frames(spec, f, offset, inv_std, self.image_size, out=o)
+    spec = ds.sensor_specs[sensor]
+    T = spec.frames_per_window
+    out = aligned_empty((len(ids), T) + self._shape[sensor], np.float32)
+    if sensor in self._rows:
+      shards, first = ds.frame_rows(sensor, ids)
+      for shard, row, offset, o in zip(shards.tolist(), first.tolist(), offsets, out):
+        where, scaled = self._stream(sensor, shard)
+        a = where[row] if row + T <= len(where) else -1
+        if a < 0 or where[row + T - 1] != a + T - 1:  # else its rows are consecutive there
+          raise KeyError(f"sensor {sensor!r}: the window at shard {shard} row {row} is not one "
+                         f"of the windows this reader was built for")
+        np.subtract(scaled[a:a + T], offset, out=o)
+    else:
+      inv_std = self._inv_std[sensor]
+      for f, offset, o in zip(ds.read_frames(sensor, ids), offsets, out):
+        preprocess_frames(spec, f, offset, inv_std, self.image_size, out=o)
     return out
 
 
@@ -206,7 +243,8 @@ def _check_sharding(batch_size: int, process_index: int, process_count: int) -> 
 def pretrain_dataset(dataset_dir, *, pairs: Sequence[Sequence[str]], batch_size: int,
                      image_size: int | None, seed: int, process_index: int = 0,
                      process_count: int = 1, worker_count: int = 0, augment: Augment | None = None,
-                     read_threads: int = 2, prefetch: int = 4) -> grain.IterDataset:
+                     read_threads: int = 2, prefetch: int = 4,
+                     cache_bytes: int = STREAM_CACHE_BYTES) -> grain.IterDataset:
   """Endless paired pretraining batches from the `pretrain` split.
 
   Args:
@@ -221,6 +259,8 @@ def pretrain_dataset(dataset_dir, *, pairs: Sequence[Sequence[str]], batch_size:
     worker_count: grain worker processes (0: read in this process with `read_threads` threads).
     augment: optional per-sample hook `augment({sensor: window}, rng) -> {sensor: window}`.
     read_threads, prefetch: grain ReadOptions (threads, buffered batches per process).
+    cache_bytes: memory per process for scaled frames (`STREAM_CACHE_BYTES`); 0 reads every
+      window from the store.
 
   Returns:
     A grain.IterDataset of `{pair_name: {sensor: float32 [b, T, ...]}}`, optical windows
@@ -237,18 +277,21 @@ def pretrain_dataset(dataset_dir, *, pairs: Sequence[Sequence[str]], batch_size:
                      f"{process_count}) is not divisible by the {len(pairs)} pairs")
   per_pair = per_process // len(pairs)
   dataset = hpt_store.open_dataset(dataset_dir)
-  streams = []
+  streams, windows = [], collections.defaultdict(list)
   for k, pair in enumerate(pairs):
     ids = dataset.windows("pretrain", sensors=pair)
     if len(ids) == 0:
       raise ValueError(f"{dataset.path / 'manifest.json'}: split 'pretrain' has no windows with "
                        f"sensors {pair_name(pair)} (pair_windows: "
                        f"{dataset.manifest.get('pair_windows', {}).get(pair_name(pair))})")
+    for sensor in pair:
+      windows[sensor].append(ids)
     stream = (grain.MapDataset.source(WindowSource(ids)).seed(_stream_seed(seed, k)).shuffle()
               .repeat())
     streams.append(stream[process_index::process_count].batch(per_pair, drop_remainder=True))
-  ds = grain.experimental.ZipMapDataset(streams).map(_ReadPairedBatch(_Reader(dataset, image_size),
-                                                                      pairs))
+  reader = _Reader(dataset, image_size, {s: np.concatenate(w) for s, w in windows.items()},
+                   cache_bytes)
+  ds = grain.experimental.ZipMapDataset(streams).map(_ReadPairedBatch(reader, pairs))
   if augment is not None:
     ds = ds.random_map(_AugmentBatch(augment, nested=True), seed=_stream_seed(seed, len(pairs)))
   return _to_iter(ds, worker_count, read_threads, prefetch)
@@ -274,7 +317,8 @@ def task_dataset(dataset_dir, *, split: str, fold: str | None, sensor: str, batc
                  image_size: int | None, seed: int, shuffle: bool, repeat: bool,
                  drop_remainder: bool | None = None, process_index: int = 0,
                  process_count: int = 1, worker_count: int = 0, augment: Augment | None = None,
-                 read_threads: int = 2, prefetch: int = 4) -> grain.IterDataset:
+                 read_threads: int = 2, prefetch: int = 4,
+                 cache_bytes: int = STREAM_CACHE_BYTES) -> grain.IterDataset:
   """Single-sensor batches for the downstream probes (classification, force, slip).
 
   Uses every window of `split`/`fold` whose episode has `sensor` (a paired classification
@@ -312,7 +356,7 @@ def task_dataset(dataset_dir, *, split: str, fold: str | None, sensor: str, batc
     ds = ds.repeat()
   ds = ds[process_index::process_count]
   ds = ds.batch(per_process, drop_remainder=repeat if drop_remainder is None else drop_remainder)
-  ds = ds.map(_ReadTaskBatch(_Reader(dataset, image_size), sensor))
+  ds = ds.map(_ReadTaskBatch(_Reader(dataset, image_size, {sensor: ids}, cache_bytes), sensor))
   if augment is not None:
     ds = ds.random_map(_AugmentBatch(augment, nested=False), seed=_stream_seed(seed, 1))
   return _to_iter(ds, worker_count, read_threads, prefetch)

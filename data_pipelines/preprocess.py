@@ -61,18 +61,39 @@ def reference_offset(spec: SensorSpec, reference: np.ndarray, mean: np.ndarray, 
   return ref
 
 
+def model_frame_shape(spec: SensorSpec, frame_shape, image_size: int | None) -> tuple[int, ...]:
+  """The shape of one frame as the model sees it: optical frames resized to a square
+  `image_size` (None: as stored), taxel frames as they are."""
+  frame_shape = tuple(frame_shape)
+  if spec.is_optical and image_size is not None:
+    return (image_size, image_size) + frame_shape[2:]
+  return frame_shape
+
+
+def scale_frames(spec: SensorSpec, frames: np.ndarray, inv_std: np.ndarray,
+                 image_size: int | None, out: np.ndarray | None = None) -> np.ndarray:
+  """`resize(frames) * inv_std` in float32 (into `out` if given), `inv_std` from `inverse_std`:
+  the part of `preprocess_frames` that does not depend on the episode, so a reader may compute it
+  once for a whole stream and subtract each window's reference term later."""
+  frames = np.asarray(frames)
+  x = _resize(spec, frames, image_size, out)
+  if x.shape[1:] != inv_std.shape:
+    raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and the normalisation "
+                     f"{inv_std.shape} differ in frame shape (after resizing)")
+  x *= inv_std
+  return x
+
+
 def preprocess_frames(spec: SensorSpec, frames: np.ndarray, offset: np.ndarray,
                       inv_std: np.ndarray, image_size: int | None,
                       out: np.ndarray | None = None) -> np.ndarray:
-  """`resize(frames) * inv_std - offset` in float32 (into `out` if given), `offset` from
+  """`scale_frames(frames) - offset` in float32 (into `out` if given), `offset` from
   `reference_offset` and `inv_std` from `inverse_std` (both per sensor frame shape, so a reader
   computes them once): the same result as `preprocess_window`, bit for bit."""
-  frames = np.asarray(frames)
-  x = _resize(spec, frames, image_size, out)
-  if x.shape[1:] != offset.shape:
-    raise ValueError(f"sensor {spec.name!r}: frames {frames.shape} and reference {offset.shape} "
-                     f"differ in frame shape (after resizing)")
-  x *= inv_std
+  if offset.shape != inv_std.shape:
+    raise ValueError(f"sensor {spec.name!r}: reference term {offset.shape} and normalisation "
+                     f"{inv_std.shape} differ in frame shape")
+  x = scale_frames(spec, frames, inv_std, image_size, out)
   x -= offset
   return x
 

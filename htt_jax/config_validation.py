@@ -190,6 +190,7 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "data.worker_count", 0)
   _int(cfg, "data.read_threads", 1)
   _int(cfg, "data.prefetch", 0)
+  _int(cfg, "data.stream_cache_mib", 0)
   _check_mesh(cfg, num_devices)
   if not _get(cfg, "data.root"):
     from data_pipelines.simulator import PRESETS  # the default data is simulated from a preset

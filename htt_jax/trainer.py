@@ -188,7 +188,7 @@ def train(cfg, workdir) -> dict:
       root, pairs=cfg.pairs, batch_size=cfg.batch_size, image_size=cfg.model.image_size,
       seed=cfg.seed, process_index=jax.process_index(), process_count=jax.process_count(),
       worker_count=cfg.data.worker_count, read_threads=cfg.data.read_threads,
-      prefetch=max(cfg.data.prefetch, 1)))
+      prefetch=max(cfg.data.prefetch, 1), cache_bytes=cfg.data.stream_cache_mib * 2**20))
   ckpt = checkpointing.Checkpointer(workdir, keep=cfg.keep_checkpoints)
   state, how = restore_or_init(cfg, ckpt, abstract, init_fn, data_iter)
   start = int(state.step)

@@ -90,6 +90,7 @@ IMPOSSIBLE = {
     "optim.b2": [1.0, 2.0],
     "data.worker_count": [-1],
     "data.prefetch": [-1],
+    "data.stream_cache_mib": [-1, 1.5],
     "data.preset": ["huge"],  # data.root is empty in the tiny config: the preset is used
     "sensors": [["xela", "nope", "tac02", "gsmini"], [], ["xela", "xela", "tac02", "gsmini"]],
     "pairs": [[], [["xela", "xela"]], [["xela", "nope"]], [["xela", "dtact9", "gsmini"]],

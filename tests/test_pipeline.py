@@ -186,6 +186,44 @@ def test_task_dataset_shuffled_and_repeated_keeps_static_batches(root):
   assert list(ids[:4]) != sorted(ids[:4]) or list(ids[4:8]) != sorted(ids[4:8])
 
 
+def test_reader_without_its_stream_cache_gives_the_same_batches(root, expected):
+  """Scaled streams kept in memory (the default) and windows read from the store (cache_bytes=0)
+  give the same arrays, bit for bit, for pretraining and task batches."""
+  cached, read = (_take(iter(_pretrain(root, seed=4, cache_bytes=c)), 5) for c in (2**30, 0))
+  assert all(_equal(x, y) for x, y in zip(cached, read))
+  _identify(cached[0], expected)
+  task = lambda c: list(pipeline.task_dataset(root, split="force", fold=None, sensor="gsmini",
+                                              batch_size=4, image_size=IMAGE, seed=0, shuffle=True,
+                                              repeat=False, cache_bytes=c))
+  for x, y in zip(task(2**30), task(0), strict=True):
+    np.testing.assert_array_equal(x["x"], y["x"])
+
+
+def test_reader_keeps_the_smallest_streams_that_fit_its_budget(root):
+  ds = hpt_store.open_dataset(root)
+  windows = {s: ds.windows("pretrain", sensors=p) for p in F.PAIRS for s in p}
+
+  def rows(s):  # distinct (shard, row) pairs the sensor's windows cover
+    shard, first = ds.frame_rows(s, windows[s])
+    covered = first[:, None] + np.arange(ds.sensor_specs[s].frames_per_window)
+    return len({(k, r) for k, rs in zip(shard.tolist(), covered.tolist()) for r in rs})
+
+  # Scaled bytes per sensor: rows used x float32 frame at the model's size.
+  size = {s: rows(s) * 4 * (IMAGE * IMAGE * 3 if ds.sensor_specs[s].is_optical
+                            else ds.frame_shapes[s][0]) for s in windows}
+  order = sorted(windows, key=size.get)
+  assert size[order[0]] < size[order[1]] < size[order[2]]
+  budget = size[order[0]] + size[order[1]]
+  assert sorted(pipeline._Reader(ds, IMAGE, windows, budget)._rows) == sorted(order[:2])
+  assert list(pipeline._Reader(ds, IMAGE, windows, budget - 1)._rows) == order[:1]
+  assert pipeline._Reader(ds, IMAGE, windows, 0)._rows == {}
+  # A window of another split is refused by a reader whose cache holds only pretraining rows.
+  reader = pipeline._Reader(ds, IMAGE, windows, sum(size.values()))
+  other = ds.windows("classification", sensors=F.PAIRS[0])[:1]
+  with pytest.raises(KeyError, match="not one of the windows this reader was built for"):
+    reader.sensor_batch(F.PAIRS[0][1], other)
+
+
 def test_batches_reach_the_cpu_device_without_a_copy(root):
   """Batch arrays start on a 64-byte boundary, so XLA's CPU client wraps them instead of copying
   (the trainer's device_put of each batch costs no memcpy)."""
