@@ -15,8 +15,9 @@ The reference is the same compiled step alone, measured inside the run so that i
 machine as the loop does (a shared machine drifts by several per cent over minutes): every
 `--probe_every` steps, at a flush that saves nothing, the benchmark copies the train state and runs the step
 `--probe_repeats` + 1 times on the batch about to be trained (the first run lets the input
-pipeline fill its prefetch buffer; the others are timed one by one and their median is the
-probe), then the loop goes on with the real state. Probe time is excluded from the loop time. Each window between two probes is
+pipeline fill its prefetch buffer; the others run back to back, as the loop's steps do, and
+their mean time is the probe: the step's own throughput), then the loop goes on with the real
+state. Probe time is excluded from the loop time. Each window between two probes is
 compared with the mean of its two probes (per alpha phase; a phase neither end measured takes
 the nearest probe of that phase):
   loop_efficiency = pure step time of the window's steps / loop time of the window,
@@ -27,8 +28,8 @@ after a probe with a full prefetch buffer; that favours the loop by at most `pre
 input work per window (~0.2 % of a 50-step CPU-default window). Each window also reports the
 CPU time the hypervisor gave to other guests meanwhile (`steal_s`, from /proc/stat): on a shared
 virtual machine that is time neither the loop nor the step had. And it splits each window's CPU
-time by thread group (`threads_cpu_s`: XLA's compute threads, the loop's main thread, tensorstore's
-pool, other Python threads, threads that ended), which says where the CPU outside the step went.
+time by thread group (`threads_cpu_s`, see `thread_cpu_seconds`: XLA's threads, the loop's main
+thread, Grain's, tensorstore's, the others), which says where the CPU outside the step went.
 
 Data: `--data_root`, else the cached simulated `small` set (~/.cache/htt_jax/hpt-sim-small-seed0)
 if it exists, else a `tiny` set simulated into a temporary folder (the benchmark never generates
@@ -62,11 +63,14 @@ def steal_seconds() -> float | None:
 
 def thread_cpu_seconds() -> dict[str, float]:
   """This process's CPU time so far by thread group (Linux /proc): "xla" (XLA's compute threads),
-  "main" (the training loop's thread), "tensorstore" (its I/O and decode pool), "other" (Python
-  threads: Grain's readers and prefetch, Orbax, figures) and "exited" (threads gone since)."""
+  "native" (other threads started by C++ code, unnamed: jaxlib's runtime thread, ~14 ms per
+  CPU-default step in the bare step too), "main" (the training loop's thread), "input" (Grain's
+  reader and prefetch threads), "tensorstore" (its I/O and decode pool), "other" (other Python
+  threads: Orbax, the figure thread, TensorBoard) and "exited" (threads gone since)."""
   tick = os.sysconf("SC_CLK_TCK")
+  python = {t.native_id: t.name for t in threading.enumerate()}
   main = threading.main_thread().native_id
-  out = dict.fromkeys(("xla", "main", "tensorstore", "other"), 0.0)
+  out = dict.fromkeys(("xla", "native", "main", "input", "tensorstore", "other"), 0.0)
   for tid in os.listdir("/proc/self/task"):
     try:
       with open(f"/proc/self/task/{tid}/stat") as f:
@@ -74,8 +78,11 @@ def thread_cpu_seconds() -> dict[str, float]:
     except OSError:  # the thread ended meanwhile
       continue
     name, fields = stat[stat.index("(") + 1:stat.rindex(")")], stat[stat.rindex(")") + 2:].split()
-    group = ("main" if int(tid) == main else "xla" if name.startswith("tf_XLA")
-             else "tensorstore" if name.startswith("ts_") else "other")
+    tid = int(tid)
+    group = ("main" if tid == main else "xla" if name.startswith("tf_XLA")
+             else "tensorstore" if name.startswith("ts_")
+             else "native" if tid not in python
+             else "input" if python[tid].startswith("grain") else "other")
     out[group] += (int(fields[11]) + int(fields[12])) / tick  # utime + stime
   out["exited"] = max(time.process_time() - sum(out.values()), 0.0)
   return out
@@ -104,16 +111,17 @@ class _ProbedStep:
       probe = jax.tree.map(jnp.copy, state)
       probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
       jax.block_until_ready(probe)
-      walls, cpus = [], []
-      for _ in range(self.repeats):  # each step timed alone; the median resists a hiccup
-        t0, c0 = time.perf_counter(), time.process_time()
+      # Timed back to back, as the loop runs them (each dispatch overlaps the step before): the
+      # step's own throughput. (Until session 5 each step was timed alone and the median taken,
+      # which left out the slow steps that a mean over a window includes: ~1.5 % here.)
+      t0, c0 = time.perf_counter(), time.process_time()
+      for _ in range(self.repeats):
         probe, metrics = self.fn(probe, batch, key)
-        jax.block_until_ready((probe, metrics))
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+      jax.block_until_ready((probe, metrics))
+      wall, cpu = time.perf_counter() - t0, time.process_time() - c0
       del probe
-      self.probes[c] = {"phase": self.phase_of(c), "wall_s": statistics.median(walls),
-                        "cpu_s": statistics.median(cpus), "steal_s": steal,
+      self.probes[c] = {"phase": self.phase_of(c), "wall_s": wall / self.repeats,
+                        "cpu_s": cpu / self.repeats, "steal_s": steal,
                         "threads_cpu_s": threads, "resume_threads_cpu_s": thread_cpu_seconds(),
                         "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time()}
     return self.fn(state, batch, key)
@@ -249,7 +257,7 @@ def _define_flags():
   flags.DEFINE_integer("steps", 280, "loop steps (config.total_steps is set to this)")
   flags.DEFINE_integer("skip", 20, "steps left out of the window (compilation, warm-up)")
   flags.DEFINE_integer("probe_every", 50, "steps between in-run timings of the bare step")
-  flags.DEFINE_integer("probe_repeats", 5, "timed bare steps per probe")
+  flags.DEFINE_integer("probe_repeats", 5, "bare steps timed back to back per probe")
   flags.DEFINE_string("data_root", "", "HPT store (default: cached small, else a fresh tiny)")
   flags.DEFINE_string("workdir", "", "trainer workdir (default: a temporary folder)")
   flags.DEFINE_bool("json", False, "print only the JSON result")

@@ -37,7 +37,7 @@ REFERENCE_CACHE_BYTES = 256 * 2**20
 # Per process, a reader keeps in memory, for the sensors it can fit in this many bytes (smallest
 # first), every frame its windows use already resized and multiplied by 1/std (`scale_frames`,
 # float32): a window then costs one subtraction of its episode's reference term, instead of a
-# tensorstore read, a decode and a resize (CPU-default batch: ~33 -> ~4 ms of CPU). Each shard is
+# tensorstore read, a decode and a resize (CPU-default batch: ~32 -> ~7 ms of CPU). Each shard is
 # read and scaled once, when a batch first needs it. HPT-sim small pretraining at 64 px: xela 14
 # MB, tac02 43 MB, each optical sensor 708 MB; at the paper's 224 px an optical stream would take
 # 8.7 GB and is read window by window instead. Grain worker processes each hold their own.

@@ -56,7 +56,7 @@ def get_config(arg=None):
   c.data.prefetch = 2  # batches prefetched onto the devices
   # Memory per process for frames kept resized and scaled (data_pipelines.pipeline
   # STREAM_CACHE_BYTES): the CPU default's 1.5 GB of pretraining frames fit, so its batches cost
-  # ~3 ms of CPU instead of ~30; 0 reads every window from the store.
+  # ~7 ms of CPU instead of ~32; 0 reads every window from the store.
   c.data.stream_cache_mib = 2048
 
   # Mesh axes: ("data", -1) takes every device; ("fsdp", n) shards parameters n ways.
