@@ -112,8 +112,7 @@ class _ProbedStep:
       probe, _ = self.fn(probe, batch, key)  # untimed: the pipeline refills its buffer meanwhile
       jax.block_until_ready(probe)
       # Timed back to back, as the loop runs them (each dispatch overlaps the step before): the
-      # step's own throughput. (Until session 5 each step was timed alone and the median taken,
-      # which left out the slow steps that a mean over a window includes: ~1.5 % here.)
+      # step's own throughput, slow steps included as a window's loop time includes them.
       t0, c0 = time.perf_counter(), time.process_time()
       for _ in range(self.repeats):
         probe, metrics = self.fn(probe, batch, key)

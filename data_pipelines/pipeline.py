@@ -99,11 +99,11 @@ class _Reader:
   """Reads and preprocesses windows of one dataset; one instance per process (picklable).
 
   `windows` maps each sensor the reader serves to the window ids it will be asked for; the
-  streams kept in memory are chosen from them (`STREAM_CACHE_BYTES`).
+  streams kept in memory, at most `cache_bytes` of them, are chosen from them (`STREAM_CACHE_BYTES`).
   """
 
   def __init__(self, dataset: hpt_store.HPTDataset, image_size: int | None,
-               windows: dict[str, np.ndarray], cache_bytes: int = STREAM_CACHE_BYTES):
+               windows: dict[str, np.ndarray], cache_bytes: int):
     self.dataset, self.image_size, self.cache_bytes = dataset, image_size, cache_bytes
     self._windows = {s: np.asarray(ids, np.int64) for s, ids in windows.items()}
     self._refs: collections.OrderedDict = collections.OrderedDict()  # key -> reference term

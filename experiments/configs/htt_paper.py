@@ -55,8 +55,7 @@ def get_config(arg=None):
   c.data.read_threads = 1
   c.data.prefetch = 2  # batches prefetched onto the devices
   # Memory per process for frames kept resized and scaled (data_pipelines.pipeline
-  # STREAM_CACHE_BYTES): the CPU default's 1.5 GB of pretraining frames fit, so its batches cost
-  # ~7 ms of CPU instead of ~32; 0 reads every window from the store.
+  # STREAM_CACHE_BYTES, which says what it saves); 0 reads every window from the store.
   c.data.stream_cache_mib = 2048
 
   # Mesh axes: ("data", -1) takes every device; ("fsdp", n) shards parameters n ways.
