@@ -92,12 +92,13 @@ def _define_flags():
 
 
 def main(_):
+  from htt_jax import allocator
   from htt_jax.probe_report import write_json_atomic
 
   f = flags.FLAGS
   if f.repeats < 1:
     raise app.UsageError("--repeats must be at least 1")
-  res = {"config": config_flags.get_config_filename(f["config"])}
+  res = {"config": config_flags.get_config_filename(f["config"]), "host_allocator": allocator.loaded()}
   res.update(measure(f.config, repeats=f.repeats, data_root=f.data_root))
   if f.out:
     write_json_atomic(f.out, res)
@@ -109,5 +110,7 @@ def main(_):
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   _define_flags()
   app.run(main)

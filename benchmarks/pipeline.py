@@ -32,7 +32,7 @@ import numpy as np
 
 from data_pipelines import hpt_store, pipeline
 from data_pipelines.episode import Episode
-from htt_jax import sensors
+from htt_jax import allocator, sensors
 
 # preset -> (global batch in paired samples, optical image_size, buffered batches per process,
 #            stored optical frame (H, W) of the simulator preset that config trains on)
@@ -152,9 +152,11 @@ def main(argv=None):
                         "load_avg_1min_before": round(load, 2)})
         print(json.dumps(results[-1]), file=sys.stderr, flush=True)
   info = {"dataset": args.dataset or "synthetic", "synthetic": list(datasets.values()),
-          "cpu_count": os.cpu_count()}
+          "cpu_count": os.cpu_count(), "host_allocator": allocator.loaded()}
   print(json.dumps({"info": info, "results": results}, indent=1))
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   main()

@@ -157,12 +157,13 @@ def main(argv=None):
       json.dump(run_point(args), f)
     return 0
 
+  from htt_jax import allocator
   from htt_jax.probe_report import write_json_atomic
 
   os.makedirs(args.out_dir, exist_ok=True)
   common = dict(steps=args.steps, warmup=args.warmup)
   result = {"config": args.config, "load_avg_1min_before": round(os.getloadavg()[0], 2),
-            "cpu_count": os.cpu_count()}
+            "cpu_count": os.cpu_count(), "host_allocator": allocator.loaded()}
   sweeps = args.sweeps.split(",")
   if "pairs" in sweeps:
     counts = [int(c) for c in args.pair_counts.split(",")]
@@ -210,4 +211,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   sys.exit(main())

@@ -181,11 +181,12 @@ def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(5
   import jax
 
   from benchmarks import peak as peak_lib
+  from htt_jax import allocator
 
   dtype = cfg.model.dtype_mm
   res = {"backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
          "load_avg_1min_before": round(os.getloadavg()[0], 2),
-         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         "host_allocator": allocator.loaded(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
          "matmul_precision": str(jax.config.jax_default_matmul_precision)}
   peaks = []
   if with_peak:
@@ -245,5 +246,7 @@ def main(_):
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   _define_flags()
   app.run(main)

@@ -214,16 +214,20 @@ def _define_flags():
 
 
 def main(_):
+  from htt_jax import allocator
   from htt_jax.probe_report import write_json_atomic
 
   f = flags.FLAGS
   res = profile(f.config, phase=f.phase, steps=f.steps, top=f.top)
   res["config"] = config_flags.get_config_filename(f["config"])
+  res["host_allocator"] = allocator.loaded()
   if f.out:
     write_json_atomic(f.out, res)
   print(json.dumps(res, indent=1) if f.json else "\n".join(_lines(res)))
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   _define_flags()
   app.run(main)

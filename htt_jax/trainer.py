@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from htt_jax import backbone as backbone_lib
-from htt_jax import checkpointing, config_validation, figures, optimizer, sharding
+from htt_jax import allocator, checkpointing, config_validation, figures, optimizer, sharding
 from htt_jax import train_step as ts
 from htt_jax.metrics_writer import MetricsWriter, read_metrics
 from htt_jax.model_summary import build_model
@@ -193,7 +193,7 @@ def train(cfg, workdir) -> dict:
   state, how = restore_or_init(cfg, ckpt, abstract, init_fn, data_iter)
   start = int(state.step)
   log(f"{how}; data {root}; mesh {dict(mesh.shape)}; {jax.device_count()} device(s), "
-      f"{jax.process_count()} process(es)")
+      f"{jax.process_count()} process(es); host allocator {allocator.loaded()}")
   meta = checkpointing.meta_json(cfg)
   writer = MetricsWriter(workdir, enabled=primary, resume_step=start)
   recon = (figures.TrainingReconstructions(model, abstract.params, sharding.replicated(mesh))
