@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -90,15 +91,22 @@ def thread_cpu_seconds() -> dict[str, float]:
   return out
 
 
+def minor_faults() -> int:
+  """This process's minor page faults so far (all threads): a step that gets fresh memory for
+  its temporaries pays one per 4 KiB page it touches."""
+  return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 class _ProbedStep:
   """Wraps the jitted step: stamps every call (wall and process CPU time) and, at the calls
   listed in `probe_at`, first times the bare step on a copy of the state."""
 
   def __init__(self, fn, probe_at: set[int], repeats: int, phase_of):
     self.fn, self.probe_at, self.repeats, self.phase_of = fn, probe_at, repeats, phase_of
-    self.calls, self.cpu = [], []  # entry of call c (= dispatch of step c + 1), before any probe
-    # call c -> {phase, wall_s and cpu_s per bare step, steal_s at the probe's start,
-    #            resume_s and resume_cpu_s: clocks when the probe ended}
+    # entry of call c (= dispatch of step c + 1), before any probe: wall, CPU, minor faults
+    self.calls, self.cpu, self.faults = [], [], []
+    # call c -> {phase, wall_s, cpu_s and minflt per bare step, steal_s at the probe's start,
+    #            threads_cpu_s of its timed steps, resume_*: counters when the probe ended}
     self.probes = {}
 
   def __call__(self, state, batch, key):
@@ -108,6 +116,7 @@ class _ProbedStep:
     c = len(self.calls)
     self.calls.append(time.perf_counter())
     self.cpu.append(time.process_time())
+    self.faults.append(minor_faults())
     if c in self.probe_at:
       steal, threads = steal_seconds(), thread_cpu_seconds()
       # Every probe step runs at this step's index (its schedules, its alpha phase): a probe
@@ -122,16 +131,19 @@ class _ProbedStep:
       probe, lead = self.fn(pinned(probe), batch, key)
       probe, metrics = self.fn(pinned(probe), batch, key)
       jax.block_until_ready(lead)
-      t0, c0 = time.perf_counter(), time.process_time()
+      t0, c0, f0, th0 = time.perf_counter(), time.process_time(), minor_faults(), thread_cpu_seconds()
       for _ in range(self.repeats - 1):
         probe, metrics = self.fn(pinned(probe), batch, key)
       jax.block_until_ready((probe, metrics))
-      wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+      wall, cpu, faults = time.perf_counter() - t0, time.process_time() - c0, minor_faults() - f0
+      timed_threads = {k: (v - th0[k]) / self.repeats for k, v in thread_cpu_seconds().items()}
       del probe
       self.probes[c] = {"phase": self.phase_of(c), "wall_s": wall / self.repeats,
-                        "cpu_s": cpu / self.repeats, "steal_s": steal,
+                        "cpu_s": cpu / self.repeats, "minflt": faults / self.repeats,
+                        "timed_threads_cpu_s": timed_threads, "steal_s": steal,
                         "threads_cpu_s": threads, "resume_threads_cpu_s": thread_cpu_seconds(),
-                        "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time()}
+                        "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time(),
+                        "resume_minflt": minor_faults()}
     return self.fn(state, batch, key)
 
 
@@ -224,6 +236,7 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
         "steps": [a, b], "events": events,
         "loop_s": step.calls[b] - probe[a]["resume_s"],
         "loop_cpu_s": step.cpu[b] - probe[a]["resume_cpu_s"],
+        "minflt_per_step": (step.faults[b] - probe[a]["resume_minflt"]) / (b - a),
         "pure_s": sum(pure(s, "wall_s", (a, b)) for s in range(a, b)),
         "pure_cpu_s": sum(pure(s, "cpu_s", (a, b)) for s in range(a, b)),
         "steal_s": None if probe[a]["steal_s"] is None else probe[b]["steal_s"] - probe[a]["steal_s"],
@@ -243,7 +256,8 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
       "checkpoint_every": cfg.checkpoint_every, "log_every": cfg.log_every,
       "figure_every": cfg.figure_every, "probe_every": probe_every, "probe_repeats": probe_repeats,
       "probe_timing": "back to back (mean of probe_repeats steps, timed from the end of the step before them)",
-      "probes": {str(c): {k: r[k] for k in ("phase", "wall_s", "cpu_s")} for c, r in probe.items()},
+      "probes": {str(c): {k: r[k] for k in ("phase", "wall_s", "cpu_s", "minflt", "timed_threads_cpu_s")}
+                 for c, r in probe.items()},
       "loop_s_per_step": loop_s / n, "loop_samples_per_s": cfg.batch_size * n / loop_s,
       "pure_s_per_step_mix": pure_s / n, "pure_samples_per_s_mix": cfg.batch_size * n / pure_s,
       "loop_efficiency": pure_s / loop_s, "loop_overhead_frac": 1.0 - pure_s / loop_s,
@@ -276,12 +290,13 @@ def _define_flags():
 
 
 def main(_):
+  from htt_jax import allocator
   from htt_jax.probe_report import write_json_atomic
 
   f = flags.FLAGS
   load = round(os.getloadavg()[0], 2)
   res = {"config": config_flags.get_config_filename(f["config"]), "overrides": sys.argv[1:],
-         "load_avg_1min_before": load}
+         "load_avg_1min_before": load, "host_allocator": allocator.loaded()}
   res.update(measure(f.config, steps=f.steps, skip=f.skip, probe_every=f.probe_every,
                      probe_repeats=f.probe_repeats, data_root=f.data_root, workdir=f.workdir))
   res["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
@@ -296,5 +311,7 @@ def main(_):
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   _define_flags()
   app.run(main)
