@@ -19,9 +19,11 @@ by tens of per cent within seconds), the benchmark copies the train state and ru
 run lets the input pipeline fill its prefetch buffer; the others run back to back, as the
 loop's steps do, and the mean time of the last `--probe_repeats`, timed from the end of the
 one before them, is the probe: the step's own throughput), then the loop goes on with the real
-state. Probe time is excluded from the loop time. Each window between two probes is
-compared with the mean of its two probes (per alpha phase; a phase neither end measured takes
-the nearest probe of that phase):
+state. Probe time is excluded from the loop time. The default 20 timed steps make the reference
+nearly as long as the 25-step window it is compared with: this machine's speed moves by ±10 %
+from one 5-step probe to the next, and of two equally noisy samples the shorter sets the error.
+Each window between two probes is compared with the mean of its two probes (per alpha phase; a
+phase neither end measured takes the nearest probe of that phase):
   loop_efficiency = pure step time of the window's steps / loop time of the window,
 in wall time and in process CPU time (all threads, the data threads included), and in wall time
 against one run-wide reference (the median probe of each phase), which a single slow probe
@@ -265,6 +267,11 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
       # The same with one reference for the whole run: the median probe of each phase.
       "loop_efficiency_median_reference": sum(median_probe[phase_of(s)]
                                               for s in range(probes[0], probes[-1])) / loop_s,
+      # The spread of the windows' own efficiencies: the run's precision (windows that share a
+      # probe are not independent, so their standard error is a lower bound of the run's).
+      "window_efficiencies": [w["pure_s"] / w["loop_s"] for w in windows],
+      "window_efficiency_sd": (statistics.stdev(w["pure_s"] / w["loop_s"] for w in windows)
+                               if len(windows) > 1 else None),
       "plain_windows_efficiency": total("pure_s", plain) / total("loop_s", plain) if plain else None,
       "plain_windows_efficiency_cpu_time": (total("pure_cpu_s", plain) / total("loop_cpu_s", plain)
                                             if plain else None),
@@ -282,7 +289,7 @@ def _define_flags():
   flags.DEFINE_integer("steps", 280, "loop steps (config.total_steps is set to this)")
   flags.DEFINE_integer("skip", 20, "steps left out of the window (compilation, warm-up)")
   flags.DEFINE_integer("probe_every", 25, "steps between in-run timings of the bare step")
-  flags.DEFINE_integer("probe_repeats", 5, "bare steps timed back to back per probe (>= 1)")
+  flags.DEFINE_integer("probe_repeats", 20, "bare steps timed back to back per probe (>= 1)")
   flags.DEFINE_string("data_root", "", "HPT store (default: cached small, else a fresh tiny)")
   flags.DEFINE_string("workdir", "", "trainer workdir (default: a temporary folder)")
   flags.DEFINE_bool("json", False, "print only the JSON result")
