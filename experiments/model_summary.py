@@ -25,4 +25,6 @@ def main(_):
 
 
 if __name__ == "__main__":
+  from htt_jax.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
   app.run(main)
