@@ -66,7 +66,8 @@ def use_tcmalloc() -> None:
   env = dict(os.environ)
   env["LD_PRELOAD"] = ":".join(filter(None, (library, env.get("LD_PRELOAD"))))
   env[_TRIED] = "1"
-  # tcmalloc reports every allocation over 1 GiB on stderr; the stream cache makes such blocks.
+  # tcmalloc prints a line on stderr for every allocation over 1 GiB (a large train state or
+  # stream cache makes some); they are not errors.
   env.setdefault("TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD", str(2**40))
   sys.stdout.flush()
   sys.stderr.flush()
