@@ -35,7 +35,7 @@ def _run(find: str = "", **env) -> dict:
 def test_a_preload_that_does_not_take_runs_the_command_once_more_and_stops():
   # A library that is not tcmalloc: the process is re-executed with it preloaded and the same
   # arguments, and the re-executed process, still on glibc, must not execute itself again.
-  res = _run(find="allocator.find_tcmalloc = lambda: 'libm.so.6'", LD_PRELOAD="")
+  res = _run(find="allocator.find_tcmalloc = lambda: 'libm.so.6'")
   assert res == {"argv": ["a", "--b=c"], "loaded": "glibc", "preload": "libm.so.6", "tried": "1"}
 
 
