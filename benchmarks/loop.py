@@ -138,12 +138,13 @@ class _ProbedStep:
         probe, metrics = self.fn(pinned(probe), batch, key)
       jax.block_until_ready((probe, metrics))
       wall, cpu, faults = time.perf_counter() - t0, time.process_time() - c0, minor_faults() - f0
-      timed_threads = {k: (v - th0[k]) / self.repeats for k, v in thread_cpu_seconds().items()}
+      th1 = thread_cpu_seconds()  # the timed steps' end and the next window's start
       del probe
       self.probes[c] = {"phase": self.phase_of(c), "wall_s": wall / self.repeats,
                         "cpu_s": cpu / self.repeats, "minflt": faults / self.repeats,
-                        "timed_threads_cpu_s": timed_threads, "steal_s": steal,
-                        "threads_cpu_s": threads, "resume_threads_cpu_s": thread_cpu_seconds(),
+                        "timed_threads_cpu_s": {k: (v - th0[k]) / self.repeats
+                                                for k, v in th1.items()},
+                        "steal_s": steal, "threads_cpu_s": threads, "resume_threads_cpu_s": th1,
                         "resume_s": time.perf_counter(), "resume_cpu_s": time.process_time(),
                         "resume_minflt": minor_faults()}
     return self.fn(state, batch, key)
@@ -249,6 +250,7 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
     return sum(w[key] for w in ws)
 
   plain = [w for w in windows if not w["events"]]
+  efficiencies = [w["pure_s"] / w["loop_s"] for w in windows]
   loop_s, pure_s = total("loop_s", windows), total("pure_s", windows)
   n = probes[-1] - probes[0]
   n_align = sum(alpha_positive(s) for s in range(probes[0], probes[-1]))
@@ -269,9 +271,8 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
                                               for s in range(probes[0], probes[-1])) / loop_s,
       # The spread of the windows' own efficiencies: the run's precision (windows that share a
       # probe are not independent, so their standard error is a lower bound of the run's).
-      "window_efficiencies": [w["pure_s"] / w["loop_s"] for w in windows],
-      "window_efficiency_sd": (statistics.stdev(w["pure_s"] / w["loop_s"] for w in windows)
-                               if len(windows) > 1 else None),
+      "window_efficiencies": efficiencies,
+      "window_efficiency_sd": statistics.stdev(efficiencies) if len(efficiencies) > 1 else None,
       "plain_windows_efficiency": total("pure_s", plain) / total("loop_s", plain) if plain else None,
       "plain_windows_efficiency_cpu_time": (total("pure_cpu_s", plain) / total("loop_cpu_s", plain)
                                             if plain else None),
