@@ -7,10 +7,13 @@ PY := .venv/bin/python
 pretrain: .venv/installed
 	$(PY) -m experiments.pretrain --config experiments/configs/htt_cpu.py --workdir runs/htt_cpu
 
+lint: .venv/installed
+	.venv/bin/ruff check .
+
 test: .venv/installed
 	$(PY) -m pytest -q
 
 test-slow: .venv/installed
 	$(PY) -m pytest -q -m slow
 
-.PHONY: pretrain test test-slow
+.PHONY: pretrain lint test test-slow

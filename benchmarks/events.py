@@ -39,8 +39,8 @@ def measure(cfg, *, repeats: int, data_root: str = "") -> dict:
 
   from benchmarks.loop import pick_data_root
   from data_pipelines import pipeline
-  from htt_jax import checkpointing, figures, sharding, trainer
-  from htt_jax import train_step as ts
+  from experiments.training import checkpointing, figures, sharding, trainer
+  from htt_jax.pretraining import train_step as ts
 
   model, _, mesh, abstract, init_fn, _ = trainer.build(cfg)
   out = []
@@ -92,8 +92,8 @@ def _define_flags():
 
 
 def main(_):
-  from htt_jax import allocator
-  from htt_jax.probe_report import write_json_atomic
+  from experiments.runtime import allocator
+  from experiments.runtime.files import write_json_atomic
 
   f = flags.FLAGS
   if f.repeats < 1:
@@ -110,7 +110,7 @@ def main(_):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   _define_flags()
   app.run(main)

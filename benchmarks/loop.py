@@ -4,7 +4,7 @@ Usage:
   python -m benchmarks.loop --config experiments/configs/htt_cpu.py --steps 280 --json
   python -m benchmarks.loop --config experiments/configs/htt_cpu.py --data_root DIR
 
-Runs the real `htt_jax.trainer.train` for `--steps` steps (config.total_steps is set to it; the
+Runs the real `experiments.training.trainer.train` for `--steps` steps (config.total_steps is set to it; the
 log / checkpoint / figure periods stay the config's, so at the default 280 steps the window,
 steps 25-275, holds the CPU default's checkpoint and figure at step 150) and stamps every call of the jitted
 step. The trainer blocks on the metrics every `log_every` steps, so the call after such a flush
@@ -157,7 +157,7 @@ def pick_data_root(cfg, data_root: str, tmp: str) -> tuple[str, str]:
   cached = Path(cfg.data.cache_dir).expanduser() / f"hpt-sim-small-seed{cfg.seed}"
   if (cached / "manifest.json").is_file():
     return str(cached), "cached small"
-  from data_pipelines import simulator
+  from data_pipelines.sim import simulator
 
   root = Path(tmp) / "hpt-sim-tiny"
   simulator.generate(root, preset="tiny", seed=cfg.seed, progress=False)
@@ -168,7 +168,8 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
             data_root: str = "", workdir: str = "") -> dict:
   import jax
 
-  from htt_jax import schedules, trainer
+  from experiments.training import trainer
+  from htt_jax.pretraining import schedules
 
   cfg = cfg.copy_and_resolve_references()
   if probe_repeats < 1:
@@ -298,8 +299,8 @@ def _define_flags():
 
 
 def main(_):
-  from htt_jax import allocator
-  from htt_jax.probe_report import write_json_atomic
+  from experiments.runtime import allocator
+  from experiments.runtime.files import write_json_atomic
 
   f = flags.FLAGS
   load = round(os.getloadavg()[0], 2)
@@ -319,7 +320,7 @@ def main(_):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   _define_flags()
   app.run(main)

@@ -30,9 +30,11 @@ import time
 
 import numpy as np
 
-from data_pipelines import hpt_store, pipeline
-from data_pipelines.episode import Episode
-from htt_jax import allocator, sensors
+from data_pipelines import pipeline
+from data_pipelines.store import hpt_store
+from data_pipelines.store.episode import Episode
+from experiments.runtime import allocator
+from htt_jax import sensors
 
 # preset -> (global batch in paired samples, optical image_size, buffered batches per process,
 #            stored optical frame (H, W) of the simulator preset that config trains on)
@@ -157,6 +159,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   main()

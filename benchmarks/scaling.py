@@ -157,8 +157,8 @@ def main(argv=None):
       json.dump(run_point(args), f)
     return 0
 
-  from htt_jax import allocator
-  from htt_jax.probe_report import write_json_atomic
+  from experiments.runtime import allocator
+  from experiments.runtime.files import write_json_atomic
 
   os.makedirs(args.out_dir, exist_ok=True)
   common = dict(steps=args.steps, warmup=args.warmup)
@@ -211,6 +211,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   sys.exit(main())

@@ -25,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipelines import hpt_store
+from data_pipelines.store import hpt_store
 from htt_jax import sensors as sensor_registry
-
 
 
 def features(ds: hpt_store.HPTDataset, sensor: str, ids: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -214,7 +213,7 @@ def main(argv=None) -> int:
   if args.data:
     result = run(Path(args.data), args.every)
   else:
-    from data_pipelines import simulator
+    from data_pipelines.sim import simulator
     with tempfile.TemporaryDirectory() as tmp:
       path = simulator.generate(Path(tmp) / args.preset, preset=args.preset, seed=args.seed)
       result = run(path, args.every)
@@ -224,6 +223,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   sys.exit(main())

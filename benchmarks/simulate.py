@@ -23,10 +23,13 @@ from pathlib import Path
 
 def render_throughput(shape: tuple[int, int], repeats: int = 3) -> dict:
   """Frames/s of each sensor model's output stage, and of the contact physics, single-threaded."""
-  from data_pipelines import sim_optical
+  from data_pipelines.sim import optical as sim_optical
   sim_optical.configure_worker_jax(1)
   import numpy as np
-  from data_pipelines import sim_episodes, sim_motions, sim_objects
+
+  from data_pipelines.sim import episodes as sim_episodes
+  from data_pipelines.sim import motions as sim_motions
+  from data_pipelines.sim import objects as sim_objects
   from htt_jax import sensors as sensor_registry
 
   out = {}
@@ -53,7 +56,8 @@ def render_throughput(shape: tuple[int, int], repeats: int = 3) -> dict:
 
 
 def generate_throughput(preset: str, workers: int | None, seed: int) -> dict:
-  from data_pipelines import hpt_store, simulator, validate
+  from data_pipelines.sim import simulator
+  from data_pipelines.store import hpt_store, validate
   with tempfile.TemporaryDirectory() as tmp:
     t0 = time.perf_counter()
     path = simulator.generate(Path(tmp) / preset, preset=preset, seed=seed, workers=workers, progress=False)
@@ -83,7 +87,7 @@ def main(argv=None) -> int:
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--skip-generate", action="store_true", help="only the per-sensor render figures")
   args = ap.parse_args(argv)
-  from data_pipelines import simulator
+  from data_pipelines.sim import simulator
   shape = simulator.PRESETS[args.preset].optical_shape
   result = {"cpu_count": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2)}
   if not args.skip_generate:  # first, so its workers do not compete with the render timing
@@ -94,6 +98,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   sys.exit(main())

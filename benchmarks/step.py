@@ -5,14 +5,14 @@ Usage:
   python -m benchmarks.step --config experiments/configs/htt_paper.py --config.batch_size=8 --json
   python -m benchmarks.step --config experiments/configs/htt_paper.py --config.model.dtype_mm=bfloat16
 
-The step is the trainer's own (`htt_jax.trainer.build`: mesh, shardings, donated state) fed a
-structured synthetic batch (`htt_jax.synthetic_batch`), so no dataset is needed. Two phases:
+The step is the trainer's own (`experiments.training.trainer.build`: mesh, shardings, donated state) fed a
+structured synthetic batch (`htt_jax.pretraining.synthetic_batch`), so no dataset is needed. Two phases:
 "align" (alpha_t > 0: MAE + alignment branch, the steady state of pretraining) and "mae"
 (alpha_t = 0: the hold phase, where the alignment branch is skipped by `lax.cond`).
 
 Reported: compile time; per phase the median of >= 10 blocked step times after warm-up, paired
 samples/s from it, samples/s of back-to-back (unblocked) dispatch as the trainer runs it, the
-analytic matmul FLOPs of the phase (`htt_jax.flops`), achieved GFLOP/s and MFU against the
+analytic matmul FLOPs of the phase (`htt_jax.pretraining.flops`), achieved GFLOP/s and MFU against the
 matmul peak measured in the same process just before and after (`benchmarks.peak`; the larger
 of the two is the denominator, so load during one of them cannot inflate MFU); XLA's own
 cost_analysis FLOPs; memory (XLA's buffer assignment, device peak where the backend reports it,
@@ -67,16 +67,17 @@ def memory_report(compiled) -> dict:
 
 def build_step(cfg):
   """The trainer's (model, tx, mesh, abstract state, jitted init, jitted step) and where they
-  came from. `htt_jax.trainer` imports the data and checkpoint stack (grain, orbax); where that
+  came from. `experiments.training.trainer` imports the data and checkpoint stack (grain, orbax); where that
   is missing (a bare accelerator image) the same jit is built here, as `trainer.build` does."""
   try:
-    from htt_jax import trainer
+    from experiments.training import trainer
   except ImportError as e:
     import jax
 
-    from htt_jax import optimizer, sharding
-    from htt_jax import train_step as ts
-    from htt_jax.model_summary import build_model
+    from experiments.training import sharding
+    from experiments.training.model_summary import build_model
+    from htt_jax.pretraining import optimizer
+    from htt_jax.pretraining import train_step as ts
 
     model = build_model(cfg)
     tx = optimizer.make_optimizer(cfg.optim, cfg.total_steps)
@@ -91,7 +92,7 @@ def build_step(cfg):
                       in_shardings=(state_sh, batch_sh, sharding.replicated(mesh)),
                       out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
     return (model, tx, mesh, abstract, init_fn, step_fn), f"benchmarks.step ({e})"
-  return trainer.build(cfg), "htt_jax.trainer.build"
+  return trainer.build(cfg), "experiments.training.trainer.build"
 
 
 def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -> dict:
@@ -102,9 +103,10 @@ def measure(cfg, *, steps: int = 12, warmup: int = 3, phases=("align", "mae")) -
   import jax
   import numpy as np
 
-  from htt_jax import flops, sharding
-  from htt_jax.model_summary import xla_flops
-  from htt_jax.synthetic_batch import synthetic_batch
+  from experiments.training import sharding
+  from experiments.training.model_summary import xla_flops
+  from htt_jax.pretraining import flops
+  from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
   if steps < 10:
     raise ValueError(f"--steps={steps}: the median needs at least 10 timed steps")
@@ -181,7 +183,7 @@ def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(5
   import jax
 
   from benchmarks import peak as peak_lib
-  from htt_jax import allocator
+  from experiments.runtime import allocator
 
   dtype = cfg.model.dtype_mm
   res = {"backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
@@ -230,7 +232,7 @@ def _define_flags():
 
 
 def main(_):
-  from htt_jax import probe_report
+  from experiments.runtime import files
 
   f = flags.FLAGS
   cfg = f.config
@@ -238,7 +240,7 @@ def main(_):
   res.update(benchmark(cfg, steps=f.steps, warmup=f.warmup, phases=tuple(f.phases),
                        peak_sizes=tuple(int(s) for s in f.peak_sizes), with_peak=f.peak))
   if f.out:
-    probe_report.write_json_atomic(f.out, res)
+    files.write_json_atomic(f.out, res)
   if f.json:
     print(json.dumps(res, indent=1))
   else:
@@ -246,7 +248,7 @@ def main(_):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   _define_flags()
   app.run(main)

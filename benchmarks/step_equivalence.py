@@ -34,10 +34,10 @@ def run_here(config_path: str, out: str) -> None:
   import jax
   import jax.numpy as jnp
 
-  from htt_jax import optimizer
-  from htt_jax import train_step as ts
-  from htt_jax.model_summary import build_model
-  from htt_jax.synthetic_batch import synthetic_batch
+  from experiments.training.model_summary import build_model
+  from htt_jax.pretraining import optimizer
+  from htt_jax.pretraining import train_step as ts
+  from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
   spec = importlib.util.spec_from_file_location("equivalence_config", config_path)
   mod = importlib.util.module_from_spec(spec)
@@ -113,6 +113,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   sys.exit(main())

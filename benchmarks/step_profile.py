@@ -24,7 +24,6 @@ import json
 import os
 import re
 import statistics
-import sys
 import tempfile
 import time
 
@@ -129,8 +128,8 @@ def profile(cfg, *, phase: str = "align", steps: int = 3, top: int = 25) -> dict
   import numpy as np
 
   from benchmarks.step import _phase_step, build_step
-  from htt_jax import sharding
-  from htt_jax.synthetic_batch import synthetic_batch
+  from experiments.training import sharding
+  from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
   (model, _, mesh, abstract, init_fn, step_fn), _ = build_step(cfg)
   with jax.set_mesh(mesh):
@@ -214,8 +213,8 @@ def _define_flags():
 
 
 def main(_):
-  from htt_jax import allocator
-  from htt_jax.probe_report import write_json_atomic
+  from experiments.runtime import allocator
+  from experiments.runtime.files import write_json_atomic
 
   f = flags.FLAGS
   res = profile(f.config, phase=f.phase, steps=f.steps, top=f.top)
@@ -227,7 +226,7 @@ def main(_):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   _define_flags()
   app.run(main)

@@ -24,10 +24,9 @@ from typing import Callable, Sequence
 import grain
 import numpy as np
 
-from data_pipelines import hpt_store
-from data_pipelines.preprocess import (inverse_std, model_frame_shape, preprocess_frames,
-                                      reference_offset, scale_frames)
-from htt_jax.host_memory import aligned_empty
+from data_pipelines.host_memory import aligned_empty
+from data_pipelines.store import hpt_store
+from htt_jax.preprocess import inverse_std, model_frame_shape, preprocess_frames, reference_offset, scale_frames
 from htt_jax.sensors import pair_name
 
 # Reference terms kept per process (bytes; oldest dropped first): one per (shard, sensor,
@@ -155,7 +154,7 @@ class _Reader:
 
   def sensor_batch(self, sensor: str, ids: np.ndarray) -> np.ndarray:
     """Preprocessed windows float32 [n, T, ...] of `sensor` for window ids [n], in one
-    64-byte-aligned array (`htt_jax.host_memory`); equal to `preprocess_window` of each window,
+    64-byte-aligned array (`data_pipelines.host_memory`); equal to `preprocess_window` of each window,
     bit for bit."""
     ds = self.dataset
     ids = np.asarray(ids, np.int64)

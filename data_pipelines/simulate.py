@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from data_pipelines import simulator
+from data_pipelines.sim import simulator
 
 
 def main(argv=None) -> int:
@@ -31,7 +31,7 @@ def main(argv=None) -> int:
   except FileExistsError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  from data_pipelines import hpt_store
+  from data_pipelines.store import hpt_store
   m = hpt_store.read_manifest(path)
   prov = m["provenance"]
   print(json.dumps({"dataset": str(path), "seconds": prov["seconds"], "counts": m["counts"],

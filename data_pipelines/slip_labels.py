@@ -40,7 +40,7 @@ from typing import Literal
 
 import numpy as np
 
-STATIC, INCIPIENT, SLIDE = 0, 1, 2  # indices into data_pipelines.episode.SLIP_CLASSES
+STATIC, INCIPIENT, SLIDE = 0, 1, 2  # indices into data_pipelines.store.episode.SLIP_CLASSES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,7 +213,7 @@ def label_slip(wrench: np.ndarray, params: SlipLabelParams | None = None, *, whe
     where: prefix of error messages (e.g. the episode id).
 
   Returns:
-    [T] int8: 0 static, 1 incipient, 2 slide (data_pipelines.episode.SLIP_CLASSES).
+    [T] int8: 0 static, 1 incipient, 2 slide (data_pipelines.store.episode.SLIP_CLASSES).
   """
   params = params or SlipLabelParams()
   wrench = _check_wrench(wrench, where)

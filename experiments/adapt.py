@@ -31,7 +31,7 @@ flags.DEFINE_enum("zero_shot_norm", "source", ["source", "target"],
 def main(argv):
   del argv
   f = flags.FLAGS
-  from htt_jax import adapt
+  from experiments.evaluation import adapt
   cfg = adapt.AdaptConfig(steps=f.steps, batch_size=f.batch_size, lr=f.lr, seed=f.seed, split=f.split,
                           init_encoder_from=f.init_encoder_from)
   adapt.run_adapt(f.backbone, f.sensor, f.data, f.out, cfg, zero_shot_from=f.zero_shot_from,
@@ -39,6 +39,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

@@ -10,11 +10,11 @@ flags.DEFINE_string("workdir", None, "a pretraining workdir", required=True)
 
 def main(argv):
   del argv
-  from htt_jax import trainer
+  from experiments.training import trainer
   print(trainer.export_from_workdir(flags.FLAGS.workdir))
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

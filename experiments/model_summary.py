@@ -16,7 +16,7 @@ flags.DEFINE_bool("run", True, "also compile and run one step on synthetic data"
 
 
 def main(_):
-  from htt_jax import model_summary
+  from experiments.training import model_summary
 
   cfg = flags.FLAGS.config
   if flags.FLAGS.batch_size:
@@ -25,6 +25,6 @@ def main(_):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

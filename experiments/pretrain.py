@@ -33,7 +33,7 @@ def main(argv):
     jax.distributed.initialize(coordinator_address=f.coordinator, num_processes=f.num_processes,
                                process_id=f.process_id,
                                heartbeat_timeout_seconds=f.heartbeat_timeout_s)
-  from htt_jax import trainer
+  from experiments.training import trainer
   if f.num_processes == 1:
     trainer.train(f.config, f.workdir)
     return
@@ -51,6 +51,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

@@ -31,8 +31,8 @@ flags.DEFINE_string("name", None, "method name in the outputs (default: backbone
 def main(argv):
   del argv
   f = flags.FLAGS
-  from htt_jax import probes
-  from htt_jax.probe_train import default_config
+  from experiments.evaluation.probe import run as probes
+  from experiments.evaluation.probe.train import default_config
   cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
                        class_balance=f.class_balance)
   probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
@@ -40,6 +40,6 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

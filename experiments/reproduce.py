@@ -13,7 +13,8 @@ from absl import app, flags
 
 flags.DEFINE_string("data", None, "HPT store directory (e.g. the simulator's small preset)", required=True)
 flags.DEFINE_string("out", None, "output directory", required=True)
-flags.DEFINE_enum("scale", "cpu", ["cpu", "paper", "tiny"], "compute budget (tiny: a smoke test) (see htt_jax.reproduce.SCALES)")
+flags.DEFINE_enum("scale", "cpu", ["cpu", "paper", "tiny"],
+                  "compute budget (tiny: a smoke test; experiments.evaluation.reproduce.run.SCALES)")
 flags.DEFINE_list("sensors", ["xela", "tac02", "dtact9", "gsmini"], "sensors to probe")
 flags.DEFINE_list("tasks", ["classification", "force", "slip"], "tasks to probe")
 flags.DEFINE_string("mae_backbone", None, "use this MAE backbone instead of pretraining one")
@@ -24,13 +25,13 @@ flags.DEFINE_bool("unseen", True, "evaluate the held-out sensor (zero-shot and a
 def main(argv):
   del argv
   f = flags.FLAGS
-  from htt_jax import reproduce
+  from experiments.evaluation.reproduce import run as reproduce
   given = {k: v for k, v in (("MAE", f.mae_backbone), ("HTT", f.htt_backbone)) if v}
   reproduce.reproduce(f.data, f.out, f.scale, sensors=tuple(f.sensors), tasks=tuple(f.tasks),
                       backbone_dirs=given, unseen=f.unseen)
 
 
 if __name__ == "__main__":
-  from htt_jax.allocator import use_tcmalloc
-  use_tcmalloc()  # where the machine has it (htt_jax/allocator.py)
+  from experiments.runtime.allocator import use_tcmalloc
+  use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
   app.run(main)

@@ -3,6 +3,14 @@
 Public API (imported on first use, so `import htt_jax` stays light and pulls in no training code):
   htt_jax.load_backbone(path) -> Backbone   an exported backbone (encoders + trunk)
   htt_jax.encode(backbone, sensor, window, *, reference=None, pool=True)   embeddings for policies
+
+The model library, and only that; it imports no other package of this project:
+  sensors       the sensor registry (a sensor is data: SensorSpec)
+  model/        tokenizers, positions, blocks, encoders, trunk, decoders, predictors, HTT
+  pretraining/  losses, schedules, optimizer, the one jitted train_step, flops
+  preprocess    the input contract shared by the data pipeline and encode
+  backbone      export / load of encoders + trunk
+  encode        embeddings of raw windows for policies
 """
 
 _LAZY = {"encode": ("htt_jax.encode", "encode"),

@@ -18,10 +18,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from htt_jax import sensors as sensor_registry
-from htt_jax.model import BACKBONE_KEYS, HTT, ModelConfig
+from htt_jax.model.htt import BACKBONE_KEYS, HTT, ModelConfig
 
 BACKBONE_FORMAT = "htt-backbone/1"
 
@@ -65,6 +64,8 @@ def export_backbone(path, model: HTT, params, norm_stats: dict, provenance: dict
     tmp.mkdir(parents=True)
   _barrier("export_backbone:start")
   tree = jax.tree.map(np.asarray, {k: params[k] for k in BACKBONE_KEYS})
+  import orbax.checkpoint as ocp  # here, not at the top: `import htt_jax.encode` stays free of Orbax
+
   with ocp.StandardCheckpointer() as ckptr:
     ckptr.save(tmp / "params", tree)
     ckptr.wait_until_finished()
@@ -103,6 +104,8 @@ def load_backbone(path) -> Backbone:
     specs.append(spec)
   model = HTT(ModelConfig(**info["model"]), tuple(specs), tuple(tuple(p) for p in info["pairs"]))
   abstract = jax.eval_shape(lambda: model.init(jax.random.key(0), with_heads=False))
+  import orbax.checkpoint as ocp  # here, not at the top: `import htt_jax.encode` stays free of Orbax
+
   with ocp.StandardCheckpointer() as ckptr:
     params = ckptr.restore(path / "params", abstract)
   norm = {s: (np.asarray(v["mean"], np.float32), np.asarray(v["std"], np.float32))

@@ -7,7 +7,7 @@
 A raw window is what the sensor delivers in 0.2 s: optical `[..., T, H, W, 3]` uint8 (T = 4 at
 20 Hz, any H x W: frames are resized to the backbone's input side), taxel `[..., T, C]` float
 (xela 20 x 48, tac02 40 x 75). The non-contact reference frame is subtracted and the backbone's
-normalisation statistics applied with `data_pipelines.preprocess.preprocess_window`, exactly as
+normalisation statistics applied with `htt_jax.preprocess.preprocess_window`, exactly as
 in pretraining and in the probes; then T(E_i(x)) runs jitted on all tokens. `pool=True` returns
 the mean over tokens `[..., D]` (what the probes' heads see), `pool=False` the tokens
 `[..., N, D]`. Nothing here imports training code (optimizer, step, data pipeline).
@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from data_pipelines.preprocess import preprocess_window
 from htt_jax.backbone import Backbone, load_backbone
-from htt_jax.model import HTT, embed
+from htt_jax.model.htt import HTT, embed
+from htt_jax.preprocess import preprocess_window
 from htt_jax.sensors import SensorSpec
 
 DEFAULT_BATCH = 64
@@ -90,7 +90,7 @@ def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool: bool =
       chunk = np.concatenate([chunk, np.zeros((size - len(chunk),) + chunk.shape[1:], chunk.dtype)])
     out.append(np.asarray(fn(p, chunk))[:min(batch_size, len(x) - i)])
   if not out:
-    n, d = 0, model.config.dim
+    d = model.config.dim
     return np.zeros((0, d) if pool else (0, model.num_tokens(sensor), d), np.float32)
   return np.concatenate(out)
 

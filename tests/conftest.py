@@ -27,6 +27,6 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
   """The simulator's `tiny` preset, generated once per test session."""
-  from data_pipelines import simulator
+  from data_pipelines.sim import simulator
   return simulator.generate(tmp_path_factory.mktemp("hpt") / "tiny", preset="tiny", seed=0,
                             workers=2, progress=False)

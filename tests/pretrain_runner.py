@@ -17,7 +17,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
 import os, signal, sys
-from htt_jax import checkpointing
+from experiments.training import checkpointing
 k = int(os.environ["HTT_TEST_KILL_AFTER_CHECKPOINT"])
 _save = checkpointing.Checkpointer.save
 def save(self, step, *a, **kw):

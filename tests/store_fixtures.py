@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_pipelines.episode import Episode
+from data_pipelines.store.episode import Episode
 from htt_jax import sensors
 
 OPTICAL_SHAPE = (24, 32, 3)
@@ -85,7 +85,7 @@ def build_dataset(root, *, pretrain_episodes_count=4, jitter=0.3, empty_slip=Fal
   episodes (object ids, train/test folds), one of single-sensor force/slip episodes with
   wrench and slip labels (gsmini and xela). `empty_slip` adds a slip episode with no windows.
   """
-  from data_pipelines import hpt_store
+  from data_pipelines.store import hpt_store
   half = pretrain_episodes_count // 2
   pre = [make_episode(i, PAIRS[i % 2], jitter=jitter) for i in range(pretrain_episodes_count)]
   cls = [make_episode(100 + i, PAIRS[i % 2], split="classification",
@@ -107,7 +107,7 @@ def build_dataset(root, *, pretrain_episodes_count=4, jitter=0.3, empty_slip=Fal
 
 def small_chunks(monkeypatch):
   """Shrinks chunks and shard files so test windows cross both kinds of boundary."""
-  from data_pipelines import zarr_arrays
+  from data_pipelines.store import zarr_arrays
   monkeypatch.setattr(zarr_arrays, "INNER_CHUNK_BYTES", 4096)
   monkeypatch.setattr(zarr_arrays, "SHARD_FILE_BYTES", 16384)
 

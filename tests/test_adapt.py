@@ -5,10 +5,9 @@ import numpy as np
 import pytest
 
 import htt_jax
-from data_pipelines import hpt_store
-from htt_jax import adapt
+from data_pipelines.store import hpt_store
+from experiments.evaluation import adapt
 from htt_jax.backbone import load_backbone
-
 from tests.test_encode import make_backbone
 
 

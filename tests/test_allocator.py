@@ -7,14 +7,14 @@ import sys
 
 import pytest
 
-from htt_jax import allocator
+from experiments.runtime import allocator
 from tests.conftest import REPO
 
 # Prints what the process sees after `use_tcmalloc` returned; `find_tcmalloc` may be replaced
 # first (FIND), in the first process and in the re-executed one alike.
 SCRIPT = """
 import json, os, sys
-from htt_jax import allocator
+from experiments.runtime import allocator
 {find}
 allocator.use_tcmalloc()
 print(json.dumps({{"argv": sys.argv[1:], "loaded": allocator.loaded(),

@@ -28,7 +28,8 @@ def _state(mesh, key):
   """A small train-state-like tree: float32 params (one leaf sharded over fsdp when the mesh
   has devices for it), an int32 step and int32/float32 optimizer leaves."""
   import jax.numpy as jnp
-  from jax.sharding import NamedSharding, PartitionSpec as P
+  from jax.sharding import NamedSharding
+  from jax.sharding import PartitionSpec as P
 
   k1, k2, k3 = jax.random.split(key, 3)
   rep = NamedSharding(mesh, P())
@@ -48,7 +49,7 @@ def _child(workdir: str) -> dict:
   import grain
   import numpy as np
 
-  from htt_jax import checkpointing, sharding
+  from experiments.training import checkpointing, sharding
 
   out = {}
   mesh4 = sharding.make_mesh((("data", 2), ("fsdp", 2)))
@@ -104,7 +105,7 @@ def test_checkpoint_without_a_leaf_or_with_another_shape_fails_naming_it(tmp_pat
   import grain
   import jax.numpy as jnp
 
-  from htt_jax import checkpointing, sharding
+  from experiments.training import checkpointing, sharding
 
   mesh = sharding.make_mesh((("data", 1), ("fsdp", 1)))
   state = _state(mesh, jax.random.key(0))
@@ -129,7 +130,7 @@ def test_saves_back_to_back_each_keep_their_own_state(tmp_path):
   import grain
   import numpy as np
 
-  from htt_jax import checkpointing, sharding
+  from experiments.training import checkpointing, sharding
 
   mesh = sharding.make_mesh((("data", 1), ("fsdp", 1)))
   big = lambda s: jax.random.normal(jax.random.key(10 + s), (1024, 1024))  # 4 MB: slow to write

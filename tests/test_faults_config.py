@@ -13,8 +13,8 @@ import ml_collections
 import pytest
 
 from experiments.configs import htt_tiny
+from experiments.training.config_validation import ConfigError, validate
 from htt_jax import sensors
-from htt_jax.config_validation import ConfigError, validate
 from tests import pretrain_runner as pr
 
 pytestmark = pytest.mark.faults

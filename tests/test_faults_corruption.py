@@ -15,8 +15,8 @@ import shutil
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, validate
-from data_pipelines.zarr_arrays import StoreError
+from data_pipelines.store import hpt_store, validate
+from data_pipelines.store.zarr_arrays import StoreError
 from tests import store_fixtures as F
 
 pytestmark = pytest.mark.faults

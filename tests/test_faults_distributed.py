@@ -27,7 +27,7 @@ import time
 
 import pytest
 
-from htt_jax.metrics_writer import read_metrics
+from experiments.training.metrics_writer import read_metrics
 from tests import pretrain_runner as pr
 
 pytestmark = [pytest.mark.faults, pytest.mark.slow]  # two processes on 2 cores: minutes
@@ -41,7 +41,7 @@ STEPS = 6
 # HTT_TEST_SIGNAL_AFTER (if set) exists.
 _SIGNAL_CHILD = r"""
 import os, signal, sys, time
-from htt_jax import metrics_writer
+from experiments.training import metrics_writer
 after = os.environ.get("HTT_TEST_SIGNAL_AFTER")
 me = int(sys.argv[sys.argv.index("--process_id") + 1])
 at = {int(s): getattr(signal, name) for p, s, name in

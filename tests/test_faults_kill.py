@@ -23,7 +23,7 @@ import time
 import numpy as np
 import pytest
 
-from htt_jax.metrics_writer import read_metrics
+from experiments.training.metrics_writer import read_metrics
 from tests import pretrain_runner as pr
 
 pytestmark = [pytest.mark.faults, pytest.mark.slow]  # ~12 process starts: minutes on 2 cores
@@ -84,7 +84,7 @@ def _wait(proc, ready, what, timeout=600.0, poll=0.002) -> None:
 
 def _state(workdir, step):
   """(state leaves by path as numpy, Grain iterator state) of checkpoint `step`."""
-  from htt_jax import checkpointing
+  from experiments.training import checkpointing
   leaves = checkpointing.read_leaves(workdir, step)
   data = json.loads((workdir / "checkpoints" / str(step) / "data" / "process_0-of-1.json").read_text())
   return leaves, data

@@ -11,8 +11,8 @@ import json
 
 import pytest
 
-from htt_jax import figures
-from htt_jax.metrics_writer import MetricsWriter, read_metrics
+from experiments.training import figures
+from experiments.training.metrics_writer import MetricsWriter, read_metrics
 
 pytestmark = pytest.mark.faults
 

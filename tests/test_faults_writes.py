@@ -18,8 +18,11 @@ import time
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, ingest, ingest_export, pipeline, temp_siblings, validate
-from data_pipelines.zarr_arrays import StoreError
+from data_pipelines import pipeline
+from data_pipelines.ingest import export as ingest_export
+from data_pipelines.ingest import recording as ingest
+from data_pipelines.store import hpt_store, temp_siblings, validate
+from data_pipelines.store.zarr_arrays import StoreError
 from tests import pretrain_runner as pr
 from tests import store_fixtures as F
 
@@ -43,7 +46,7 @@ if point.startswith("rename:"):
   os.rename = rename
 elif point.startswith("episode:"):
   n = int(point.split(":")[1])
-  from data_pipelines import hpt_store
+  from data_pipelines.store import hpt_store
   real_add = hpt_store._ShardWriter.add
   count = [0]
   def add(self, ep):

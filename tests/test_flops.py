@@ -1,14 +1,15 @@
-"""The analytic FLOP count (htt_jax/flops.py) equals the matmuls the code really performs."""
+"""The analytic FLOP count (htt_jax/pretraining/flops.py) equals the matmuls the code really performs."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
 from experiments.configs import htt_tiny
-from htt_jax import blocks, flops, optimizer
-from htt_jax import train_step as ts
-from htt_jax.model_summary import build_model, xla_flops
-from htt_jax.synthetic_batch import synthetic_batch
+from experiments.training.model_summary import build_model, xla_flops
+from htt_jax.model import blocks
+from htt_jax.pretraining import flops, optimizer
+from htt_jax.pretraining import train_step as ts
+from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
 L, S, D, R = 7, 5, 48, 2.0  # queries, source tokens, width, MLP ratio
 

@@ -14,10 +14,16 @@ import numpy as np
 import pytest
 import yaml
 
-from data_pipelines import hpt_store, ingest, ingest_export, ingest_timeline, recording_spec, slip_labels
-from data_pipelines.episode import Episode
-from data_pipelines.ingest_logs import RecordingError
-from data_pipelines.recording_spec import SpecError
+from data_pipelines import slip_labels
+from data_pipelines.ingest import __main__ as ingest_cli
+from data_pipelines.ingest import export as ingest_export
+from data_pipelines.ingest import recording as ingest
+from data_pipelines.ingest import spec as recording_spec
+from data_pipelines.ingest import timeline as ingest_timeline
+from data_pipelines.ingest.logs import RecordingError
+from data_pipelines.ingest.spec import SpecError
+from data_pipelines.store import hpt_store
+from data_pipelines.store.episode import Episode
 from htt_jax import sensors
 
 OPTICAL = (24, 32, 3)
@@ -166,7 +172,8 @@ def test_grid_windows_default_and_npz_logs_with_given_slip_column(tmp_path):
     win = ds.read_window(w)
     i = int(round((win.start_time - 0.005) * 100))  # windows start on (de-jittered) xela ticks
     np.testing.assert_array_equal(win.frames["xela"], ep.frames["xela"][i:i + 20])
-    np.testing.assert_array_equal(win.wrench, ep.wrench[int(np.argmin(np.abs(ep.wrench_timestamps - ep.timestamps["xela"][i + 19])))])
+    nearest = int(np.argmin(np.abs(ep.wrench_timestamps - ep.timestamps["xela"][i + 19])))
+    np.testing.assert_array_equal(win.wrench, ep.wrench[nearest])
 
 
 def _spec(tmp_path, episodes_yaml, **top):
@@ -288,7 +295,8 @@ def test_error_timestamps_that_go_backwards(recording, tmp_path):
   def swap(lines):
     lines[31], lines[32] = lines[32], lines[31]  # rows 30 and 31 of the xela log
   _edit_csv(rec / "ep0000" / "xela.csv", swap)
-  _ingest_fails(spec, tmp_path / "out", "xela.csv", "sensor 'xela'", "timestamps go backwards: time goes backwards at row 31")
+  _ingest_fails(spec, tmp_path / "out", "xela.csv", "sensor 'xela'",
+                "timestamps go backwards: time goes backwards at row 31")
   # The same for a video's timestamps file.
   spec2 = ingest_export.export_recording([_episode(7)], tmp_path / "rec2")
   _edit_csv(tmp_path / "rec2" / "ep0000" / "dtact9_timestamps.csv", lambda l: l.__setitem__(5, "0.0"))
@@ -345,16 +353,16 @@ def test_failure_after_good_episodes_writes_nothing(tmp_path):
 
 def test_cli_reports_windows_and_errors(tmp_path, capsys):
   spec = ingest_export.export_recording([_episode(2)], tmp_path / "rec", optical="images")
-  assert ingest.main(["--spec", str(spec), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+  assert ingest_cli.main(["--spec", str(spec), "--out", str(tmp_path / "out"), "--quiet"]) == 0
   captured = capsys.readouterr()
   summary = json.loads(captured.out)
   assert summary["windows"] == 11 and summary["windows_dropped"] == 0
   assert "11 windows, 0 dropped as not aligned" in captured.err
   # Existing output is refused, with the path; --append adds a second shard.
-  assert ingest.main(["--spec", str(spec), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+  assert ingest_cli.main(["--spec", str(spec), "--out", str(tmp_path / "out"), "--quiet"]) == 2
   assert "already exists" in capsys.readouterr().err
   spec2 = ingest_export.export_recording([_episode(5)], tmp_path / "rec2", optical="images", name="session2")
-  assert ingest.main(["--spec", str(spec2), "--out", str(tmp_path / "out"), "--append", "--quiet"]) == 0
+  assert ingest_cli.main(["--spec", str(spec2), "--out", str(tmp_path / "out"), "--append", "--quiet"]) == 0
   ds = hpt_store.open_dataset(tmp_path / "out")
   assert ds.shard_names == ["exported", "session2"] and ds.num_windows == 22
   assert [r["shard"] for r in ds.manifest["provenance"]["recordings"]] == ["exported", "session2"]

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 import yaml
 
-from data_pipelines import hpt_store
+from data_pipelines.store import hpt_store
 from htt_jax import sensors
 from tests import pretrain_runner
 from tests.test_pretrain import RUN as PRETRAIN_RUN  # same program as test_pretrain: one compile

@@ -11,7 +11,11 @@ interpolation), optical frames within MPEG-4 error, the same references, wrenche
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, ingest, ingest_export, recording_spec, simulator
+from data_pipelines.ingest import export as ingest_export
+from data_pipelines.ingest import recording as ingest
+from data_pipelines.ingest import spec as recording_spec
+from data_pipelines.sim import simulator
+from data_pipelines.store import hpt_store
 from htt_jax import sensors
 
 PRESET = "tiny"

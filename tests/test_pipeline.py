@@ -7,9 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, pipeline
-from data_pipelines.preprocess import preprocess_window
+from data_pipelines import pipeline
+from data_pipelines.store import hpt_store
 from htt_jax import sensors
+from htt_jax.preprocess import preprocess_window
 from tests import store_fixtures as F
 
 IMAGE = 16
@@ -229,7 +230,7 @@ def test_batches_reach_the_cpu_device_without_a_copy(root):
   (the trainer's device_put of each batch costs no memcpy)."""
   import jax
 
-  from htt_jax import host_memory
+  from data_pipelines import host_memory
   pretrain = next(iter(_pretrain(root)))
   task = next(iter(pipeline.task_dataset(root, split="classification", fold="train", sensor="dtact9",
                                          batch_size=2, image_size=IMAGE, seed=0, shuffle=False,

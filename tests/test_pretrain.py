@@ -72,10 +72,12 @@ def test_backbone_loads_without_training_code_and_reproduces_embeddings(referenc
 
   import jax
   import ml_collections
+
   from data_pipelines import pipeline
+  from experiments.training import checkpointing
+  from experiments.training.trainer import build
   from htt_jax import backbone as backbone_lib
-  from htt_jax import checkpointing, model as model_lib
-  from htt_jax.trainer import build
+  from htt_jax.model import htt as model_lib
 
   cfg = ml_collections.ConfigDict(json.loads((reference_run / "config.json").read_text()))
   cfg.pairs = tuple(tuple(p) for p in cfg.pairs)
@@ -102,11 +104,13 @@ import sys, numpy as np, jax
 jax.config.update("jax_enable_compilation_cache", False)
 import htt_jax
 bb = htt_jax.load_backbone({str(reference_run / 'backbone')!r})
-from htt_jax.model import embed
-out = np.asarray(jax.jit(lambda p, x: embed(bb.model, p, "gsmini", x))(bb.params, np.load({str(reference_run / 'x.npy')!r})))
+from htt_jax.model.htt import embed
+x = np.load({str(reference_run / 'x.npy')!r})
+out = np.asarray(jax.jit(lambda p, x: embed(bb.model, p, "gsmini", x))(bb.params, x))
 np.save({str(reference_run / 'emb.npy')!r}, out)
-banned = [m for m in sys.modules if m in ("optax", "grain", "htt_jax.train_step", "htt_jax.trainer",
-          "htt_jax.optimizer", "data_pipelines.pipeline", "htt_jax.checkpointing")]
+banned = [m for m in sys.modules if m in ("optax", "grain", "htt_jax.pretraining.train_step",
+          "experiments.training.trainer", "htt_jax.pretraining.optimizer", "data_pipelines.pipeline",
+          "experiments.training.checkpointing")]
 print("BANNED", banned)
 """
   proc = subprocess.run([sys.executable, "-c", child], cwd=pr.REPO, capture_output=True, text=True,

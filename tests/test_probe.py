@@ -6,14 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store
+from data_pipelines.store import hpt_store
 from experiments.configs import htt_tiny
-from htt_jax import probes
-from htt_jax.model import ModelConfig
-from htt_jax.probe_data import Fold, TaskData
-from htt_jax.probe_heads import Task
-from htt_jax.probe_train import ProbeConfig, default_config, finetune
-
+from experiments.evaluation.probe import run as probes
+from experiments.evaluation.probe.data import Fold, TaskData
+from experiments.evaluation.probe.heads import Task
+from experiments.evaluation.probe.train import ProbeConfig, default_config, finetune
+from htt_jax.model.htt import ModelConfig
 from tests.conftest import REPO
 from tests.test_encode import make_backbone
 
@@ -78,8 +77,8 @@ def test_finetuning_learns_a_learnable_task(tiny_dataset):
 
 def test_linear_probe_head_folds_the_standardisation_for_lp_ft():
   """LP-FT starts from the probe: its raw-feature head must predict what the probe predicts."""
-  from htt_jax.probe_heads import LinearHead
-  from htt_jax.probe_train import train_linear
+  from experiments.evaluation.probe.heads import LinearHead
+  from experiments.evaluation.probe.train import train_linear
   rng = np.random.default_rng(1)
   feats = rng.normal(3.0, 2.0, size=(96, 8)).astype(np.float32)
   y = (feats[:, 0] > 3.0).astype(np.int32)
@@ -108,7 +107,7 @@ def _overfittable_task(rng, n_train=32, n_eval=300, dim=64):
 
 
 def test_linear_probe_selects_the_weight_decay_with_the_best_validation_score():
-  from htt_jax.probe_train import train_linear
+  from experiments.evaluation.probe.train import train_linear
   data, ftr, fval, fte = _overfittable_task(np.random.default_rng(3))
   grid = (1e-4, 1.0, 30.0)
   cfg = default_config("linear", steps=300, lr=3e-2, weight_decay_grid=grid)
@@ -127,7 +126,7 @@ def test_linear_probe_selects_the_weight_decay_with_the_best_validation_score():
 
 
 def test_linear_probe_without_a_validation_fold_uses_the_configured_weight_decay():
-  from htt_jax.probe_train import train_linear
+  from experiments.evaluation.probe.train import train_linear
   data, ftr, _, fte = _overfittable_task(np.random.default_rng(4))
   cfg = default_config("linear", steps=50, weight_decay=1.0, weight_decay_grid=(1e-4, 30.0))
   run = train_linear(dataclasses.replace(data, val=None), ftr, fte, cfg, seed=0)

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from htt_jax import probe_metrics as pm
-from htt_jax.probe_data import renormalize
-from htt_jax.probe_heads import Task, task_loss
-from htt_jax.probe_train import ProbeConfig, batch_indices, class_weights
+from experiments.evaluation.probe import metrics as pm
+from experiments.evaluation.probe.data import renormalize
+from experiments.evaluation.probe.heads import Task, task_loss
+from experiments.evaluation.probe.train import ProbeConfig, batch_indices, class_weights
 
 
 def test_macro_f1_with_a_class_missing_from_labels_and_predictions():

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from htt_jax import reproduce_claims, reproduce_tables
+from experiments.evaluation.reproduce import claims as reproduce_claims
+from experiments.evaluation.reproduce import tables as reproduce_tables
 
 SENSORS = ("xela", "tac02", "dtact9", "gsmini")
 
@@ -99,7 +100,7 @@ def test_a_saved_probe_result_is_recognised_after_its_json_round_trip():
   import dataclasses
   import json
 
-  from htt_jax.reproduce import SCALES, made_with
+  from experiments.evaluation.reproduce.run import SCALES, made_with
   cfg = SCALES["cpu"].linear
   assert cfg.weight_decay_grid  # a tuple field, the case that broke resuming
   saved = json.loads(json.dumps({"config": dataclasses.asdict(cfg), "seeds": [0, 1, 2]}))

@@ -6,7 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from data_pipelines import sim_contact, sim_episodes, sim_motions, sim_objects
+from data_pipelines.sim import contact as sim_contact
+from data_pipelines.sim import episodes as sim_episodes
+from data_pipelines.sim import motions as sim_motions
+from data_pipelines.sim import objects as sim_objects
 
 
 def _sphere_gap(pad, radius=5.0):

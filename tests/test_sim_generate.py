@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, preview, simulator, validate
-from data_pipelines.sim_objects import CLASS_NAMES, PROBE_NAMES
+from data_pipelines.sim import preview, simulator
+from data_pipelines.sim.objects import CLASS_NAMES, PROBE_NAMES
+from data_pipelines.store import hpt_store, validate
 from htt_jax import sensors
 
 

@@ -3,7 +3,10 @@
 import numpy as np
 import pytest
 
-from data_pipelines import sim_episodes, sim_objects, sim_optical, sim_taxel
+from data_pipelines.sim import episodes as sim_episodes
+from data_pipelines.sim import objects as sim_objects
+from data_pipelines.sim import optical as sim_optical
+from data_pipelines.sim import taxel as sim_taxel
 from htt_jax import sensors
 
 SHAPE = (24, 32)

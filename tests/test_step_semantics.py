@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from experiments.configs import htt_tiny
-from htt_jax import losses, optimizer, tokenizers
-from htt_jax import train_step as ts
-from htt_jax.model import HTT, ModelConfig
-from htt_jax.synthetic_batch import synthetic_batch
+from htt_jax.model import tokenizers
+from htt_jax.model.htt import HTT, ModelConfig
+from htt_jax.pretraining import losses, optimizer
+from htt_jax.pretraining import train_step as ts
+from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
 
 @pytest.fixture(scope="module")

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import tensorstore as ts
 
-from data_pipelines import hpt_store, zarr_arrays
-from data_pipelines.channel_stats import ChannelStats
-from data_pipelines.episode import SPLITS
-from data_pipelines.zarr_arrays import StoreError
+from data_pipelines.store import hpt_store, zarr_arrays
+from data_pipelines.store.channel_stats import ChannelStats
+from data_pipelines.store.episode import SPLITS
+from data_pipelines.store.zarr_arrays import StoreError
 from htt_jax import sensors
 from tests import store_fixtures as F
 

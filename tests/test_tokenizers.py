@@ -4,7 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from htt_jax import sensors, tokenizers
+from htt_jax import sensors
+from htt_jax.model import tokenizers
 
 
 @pytest.mark.parametrize("name", ["gsmini", "dtact9", "xela", "tac02", "gelsight"])

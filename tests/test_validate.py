@@ -6,8 +6,10 @@ import shutil
 import numpy as np
 import pytest
 
-from data_pipelines import hpt_store, pipeline, validate, zarr_arrays
-from data_pipelines.zarr_arrays import StoreError
+from data_pipelines import pipeline
+from data_pipelines import validate as validate_cli
+from data_pipelines.store import hpt_store, validate, zarr_arrays
+from data_pipelines.store.zarr_arrays import StoreError
 from tests import store_fixtures as F
 
 
@@ -36,7 +38,7 @@ def test_sound_dataset_has_no_problems(tmp_path, monkeypatch, capsys):
   F.small_chunks(monkeypatch)
   F.build_dataset(tmp_path / "sound")
   assert validate.validate(tmp_path / "sound") == []
-  assert validate.main([str(tmp_path / "sound")]) == 0
+  assert validate_cli.main([str(tmp_path / "sound")]) == 0
   assert "0 errors" in capsys.readouterr().out
 
 
@@ -110,6 +112,6 @@ def test_validator_reports_every_fault_in_one_run(root, capsys):
   assert f"{manifest}: pairs[2] names unknown sensor 'foo'" in text
   assert f"{manifest}: splits.slip: empty split (0 windows)" in text
   assert ".tmp-crashed-1-abc: incomplete shard" in text
-  assert validate.main([str(root)]) == 1
+  assert validate_cli.main([str(root)]) == 1
   out = capsys.readouterr().out
   assert out.count("ERROR") == sum(p.error for p in problems) >= 7

@@ -1,0 +1,6 @@
+"""The paper's tables from one command (`python -m experiments.reproduce`).
+
+  run     pretraining of MAE and HTT, every probe, the unseen sensor; resumable
+  tables  the tables as Markdown
+  claims  which of the paper's claims hold on this data
+"""

@@ -1,0 +1,207 @@
+"""The HTT model: per-sensor encoders and decoders, a shared trunk, cross-sensor predictors.
+
+Parameters are one explicit pytree (DESIGN §3):
+  {'encoders': {sensor: ...}, 'trunk': ..., 'decoders': {sensor: ...},
+   'predictors': {'src->tgt': ...}}
+Each box is its own pure Flax module applied to its own sub-tree, so a backbone is simply
+`{'encoders', 'trunk'}` and gradient blocking is visible in the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from htt_jax import sensors as sensor_registry
+from htt_jax.model import tokenizers
+from htt_jax.model.decoders import Decoder
+from htt_jax.model.encoders import Encoder
+from htt_jax.model.predictors import Predictor
+from htt_jax.model.trunk import Trunk
+from htt_jax.sensors import SensorSpec
+
+BACKBONE_KEYS = ("encoders", "trunk")
+
+
+def predictor_name(src: str, tgt: str) -> str:
+  return f"{src}->{tgt}"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Architecture hyper-parameters (paper appendix "Architecture")."""
+
+  dim: int = 192
+  num_heads: int = 3
+  mlp_ratio: float = 4.0
+  optical_encoder_depth: int = 3
+  taxel_encoder_depth: int = 2
+  trunk_depth: int = 9
+  decoder_depth: int = 3
+  predictor_depth: int = 3
+  image_size: int = 224
+  dtype_mm: str = "float32"
+
+  @classmethod
+  def from_config(cls, cfg) -> "ModelConfig":
+    """From an ml_collections `config.model` (extra keys there are an error)."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(cfg.keys()) - fields
+    if unknown:
+      raise ValueError(f"config.model has unknown keys {sorted(unknown)}; known: {sorted(fields)}")
+    return cls(**{k: cfg[k] for k in cfg.keys()})
+
+  def encoder_depth(self, spec: SensorSpec) -> int:
+    return self.optical_encoder_depth if spec.is_optical else self.taxel_encoder_depth
+
+
+@dataclasses.dataclass(frozen=True)
+class HTT:
+  """Module definitions and pure functions over the parameter pytree."""
+
+  config: ModelConfig
+  specs: tuple[SensorSpec, ...]
+  pairs: tuple[tuple[str, str], ...] = ()
+
+  def __post_init__(self):
+    if self.config.dim % self.config.num_heads:
+      raise ValueError(f"model.dim={self.config.dim} is not divisible by model.num_heads="
+                       f"{self.config.num_heads}")
+    for spec in self.specs:
+      if spec.is_optical:
+        spec.num_tokens(self.config.image_size)  # validates the image size against the patching
+
+  @classmethod
+  def create(cls, config: ModelConfig, sensor_names, pairs=()) -> "HTT":
+    return cls(config, tuple(sensor_registry.get(s) for s in sensor_names),
+               tuple(tuple(p) for p in pairs))
+
+  # --- module definitions ---------------------------------------------------------------
+  @property
+  def dtype_mm(self) -> Any:
+    return jnp.dtype(self.config.dtype_mm)
+
+  def spec(self, sensor: str) -> SensorSpec:
+    for s in self.specs:
+      if s.name == sensor:
+        return s
+    raise KeyError(f"model has no sensor {sensor!r}; it has {[s.name for s in self.specs]}")
+
+  def _common(self):
+    c = self.config
+    return dict(dim=c.dim, num_heads=c.num_heads, mlp_ratio=c.mlp_ratio, dtype_mm=self.dtype_mm)
+
+  def encoder_module(self, sensor: str) -> Encoder:
+    spec = self.spec(sensor)
+    return Encoder(spec, self._image_size(spec), depth=self.config.encoder_depth(spec), **self._common())
+
+  def trunk_module(self) -> Trunk:
+    return Trunk(depth=self.config.trunk_depth, **self._common())
+
+  def decoder_module(self, sensor: str) -> Decoder:
+    spec = self.spec(sensor)
+    return Decoder(spec, self._image_size(spec), depth=self.config.decoder_depth, **self._common())
+
+  def predictor_module(self, src: str, tgt: str) -> Predictor:
+    spec = self.spec(tgt)
+    return Predictor(spec, self._image_size(spec), depth=self.config.predictor_depth, **self._common())
+
+  def _image_size(self, spec: SensorSpec):
+    return self.config.image_size if spec.is_optical else None
+
+  def num_tokens(self, sensor: str) -> int:
+    spec = self.spec(sensor)
+    return spec.num_tokens(self._image_size(spec))
+
+  def window_shape(self, sensor: str) -> tuple[int, ...]:
+    """Model input shape of one window, without the batch axis."""
+    spec = self.spec(sensor)
+    if spec.is_optical:
+      return (spec.frames_per_window, self.config.image_size, self.config.image_size, 3)
+    return (spec.frames_per_window, spec.channels)
+
+  def ordered_pairs(self) -> list[tuple[str, str]]:
+    return sensor_registry.ordered_pairs(self.pairs)
+
+  # --- initialisation -------------------------------------------------------------------
+  def init(self, rng, *, with_heads: bool = True) -> dict:
+    """Returns the parameter pytree. with_heads=False gives the backbone only."""
+    d = self.config.dim
+    params = {"encoders": {}, "trunk": None}
+    keys = iter(jax.random.split(rng, 2 + 2 * len(self.specs) + 2 * len(self.pairs)))
+    one = jnp.zeros((1, 1), jnp.int32)
+    for spec in self.specs:
+      patches = jnp.zeros((1, 1, spec.patch_dim()), jnp.float32)
+      params["encoders"][spec.name] = self.encoder_module(spec.name).init(next(keys), patches, one)["params"]
+    params["trunk"] = self.trunk_module().init(next(keys), jnp.zeros((1, 1, d)))["params"]
+    if not with_heads:
+      return params
+    params["decoders"] = {
+        s.name: self.decoder_module(s.name).init(next(keys), jnp.zeros((1, 1, d)), one, one)["params"]
+        for s in self.specs}
+    params["predictors"] = {
+        predictor_name(src, tgt): self.predictor_module(src, tgt).init(
+            next(keys), jnp.zeros((1, 1, d)), jnp.zeros((1, 1, d)), one, one)["params"]
+        for src, tgt in self.ordered_pairs()}
+    return params
+
+  # --- pure forward functions -----------------------------------------------------------
+  def encode_tokens(self, params, sensor, patches_BxKxP, ids_BxK):
+    """E_i on the tokens `ids` -> [B, K, D]."""
+    return self.encoder_module(sensor).apply({"params": params["encoders"][sensor]},
+                                             patches_BxKxP, ids_BxK)
+
+  def trunk(self, params, tokens_BxLxD):
+    return self.trunk_module().apply({"params": params["trunk"]}, tokens_BxLxD)
+
+  def decode(self, params, sensor, z_BxKxD, keep_ids_BxK, mask_ids_BxM):
+    return self.decoder_module(sensor).apply({"params": params["decoders"][sensor]},
+                                             z_BxKxD, keep_ids_BxK, mask_ids_BxM)
+
+  def predict(self, params, src, tgt, source_BxSxD, z_BxKxD, keep_ids_BxK, mask_ids_BxM):
+    return self.predictor_module(src, tgt).apply(
+        {"params": params["predictors"][predictor_name(src, tgt)]},
+        source_BxSxD, z_BxKxD, keep_ids_BxK, mask_ids_BxM)
+
+
+def all_ids(batch: int, num_tokens: int):
+  """[B, N] token ids 0..N-1 for a full pass."""
+  return jnp.broadcast_to(jnp.arange(num_tokens, dtype=jnp.int32), (batch, num_tokens))
+
+
+def count_params(tree) -> int:
+  return int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
+
+
+def param_counts(params) -> dict[str, int]:
+  """Parameter count per module group and per sub-module."""
+  out = {}
+  for group, sub in params.items():
+    if group == "trunk":
+      out["trunk"] = count_params(sub)
+      continue
+    for name, tree in sub.items():
+      out[f"{group}/{name}"] = count_params(tree)
+    out[group] = count_params(sub)
+  out["backbone"] = sum(out[k] for k in BACKBONE_KEYS)
+  out["total"] = count_params(params)
+  return out
+
+
+def embed(model: HTT, params, sensor: str, x, *, block_encoder_grad: bool = False):
+  """T(E_i(x)) on all tokens of a model-ready window batch: [B, *window] -> [B, N, D].
+
+  With block_encoder_grad, the encoder output is wrapped in stop_gradient (paper §4.2: "we
+  block alignment gradients at the encoder outputs").
+  """
+
+
+  patches = tokenizers.patchify(model.spec(sensor), x)
+  tokens = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
+  if block_encoder_grad:
+    tokens = jax.lax.stop_gradient(tokens)
+  return model.trunk(params, tokens)

@@ -1,0 +1,211 @@
+"""The one jitted pretraining step (DESIGN §4), exactly as the paper's eqs. (1)-(3).
+
+Per paired sample and for each sensor i of the pair:
+  1. MAE: z_v = T(E_i(x_v)) on visible tokens; D_i reconstructs the masked patches (norm-pix MSE).
+  2. h_i = T(sg(E_i(x))) on all tokens: the source for i -> j and the target for j -> i.
+  3. For i -> j: z_v^j = T(sg(E_j(x_v^j))) from the visible target subset only; P_ij(h_i, z_v^j)
+     regresses sg(h_j) at the masked target positions.
+  L = L_MAE + alpha_t * L_Align.
+
+The trunk is shared, so each pass runs it once per sequence length: sensors whose token sets
+have the same length (the two optical sensors) are concatenated along the batch axis
+(`trunk_by_length`): the same per-sample computation in fewer, larger matmuls.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from htt_jax.model import tokenizers
+from htt_jax.model.htt import HTT, all_ids, predictor_name
+from htt_jax.pretraining import losses, schedules
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+
+
+def init_state(model: HTT, tx: optax.GradientTransformation, rng) -> TrainState:
+  params = model.init(rng)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+
+def flatten_batch(model: HTT, batch) -> dict[str, jax.Array]:
+  """{pair_name: {sensor: x}} -> {sensor: x}; every model sensor must appear exactly once."""
+  flat = {}
+  for pair_name, pair_batch in batch.items():
+    for sensor, x in pair_batch.items():
+      if sensor in flat:
+        raise ValueError(f"sensor {sensor!r} appears in more than one pair of the batch")
+      flat[sensor] = x
+  return flat
+
+
+def _sensor_rng(rng, model: HTT, sensor: str):
+  return jax.random.fold_in(rng, [s.name for s in model.specs].index(sensor))
+
+
+def trunk_by_length(model: HTT, params, tokens: dict) -> dict:
+  """{key: [B_k, L_k, D]} -> {key: T(tokens)}; entries of equal [L, D] and dtype share one
+  trunk call on their concatenation along the batch axis (attention and layer norms act per
+  sample, so each sample's result is unchanged)."""
+  groups: dict = {}
+  for key, t in tokens.items():
+    groups.setdefault((t.shape[1:], t.dtype), []).append(key)
+  out = {}
+  for keys in groups.values():
+    if len(keys) == 1:
+      out[keys[0]] = model.trunk(params, tokens[keys[0]])
+      continue
+    sizes = np.cumsum([tokens[k].shape[0] for k in keys])[:-1]
+    z = model.trunk(params, jnp.concatenate([tokens[k] for k in keys], axis=0))
+    out.update(zip(keys, jnp.split(z, sizes, axis=0)))
+  return {key: out[key] for key in tokens}
+
+
+def mae_losses(model: HTT, params, x_by_sensor, rng) -> dict[str, jax.Array]:
+  """Eq. (1): per-sensor masked reconstruction loss."""
+  patches, ids, visible = {}, {}, {}
+  for sensor, x in x_by_sensor.items():
+    spec = model.spec(sensor)
+    patches[sensor] = tokenizers.patchify(spec, x)
+    b, n, _ = patches[sensor].shape
+    keep, mask = tokenizers.random_masking(_sensor_rng(rng, model, sensor), b, n, spec.mae_mask_ratio)
+    ids[sensor] = (keep, mask)
+    visible[sensor] = model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches[sensor], keep),
+                                          keep)
+  z_v = trunk_by_length(model, params, visible)
+  out = {}
+  for sensor, (keep, mask) in ids.items():
+    pred = model.decode(params, sensor, z_v[sensor], keep, mask)
+    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches[sensor], mask))
+  return out
+
+
+def full_pass(model: HTT, params, x_by_sensor) -> dict[str, jax.Array]:
+  """h_i = T(sg(E_i(x_i))) on all tokens; one pass per sensor serves as source (i -> j) and as
+  target (j -> i)."""
+  tokens = {}
+  for sensor, x in x_by_sensor.items():
+    patches = tokenizers.patchify(model.spec(sensor), x)
+    ids = all_ids(patches.shape[0], patches.shape[1])
+    # sg at the encoder output: alignment gradients never reach E_i (paper §4.2).
+    tokens[sensor] = jax.lax.stop_gradient(model.encode_tokens(params, sensor, patches, ids))
+  return trunk_by_length(model, params, tokens)
+
+
+def align_predictions(model: HTT, params, x_by_sensor, h, rng, *, target_from_full_pass=False):
+  """P_ij(h_i, z_v^j) for every ordered pair: name -> (pred [B, M, D], keep_ids, mask_ids)."""
+  ids, z_v = {}, {}
+  for k, (src, tgt) in enumerate(model.ordered_pairs()):
+    name, spec = predictor_name(src, tgt), model.spec(tgt)
+    b, n, _ = h[tgt].shape
+    keep, mask = tokenizers.random_masking(jax.random.fold_in(rng, k), b, n, spec.target_mask_ratio)
+    ids[name] = (src, tgt, keep, mask)
+    if target_from_full_pass:
+      # Literal reading (ablation only): z_v^j gathered from the full pass sees masked tokens.
+      z_v[name] = tokenizers.gather_tokens(h[tgt], keep)
+    else:
+      patches = tokenizers.gather_tokens(tokenizers.patchify(spec, x_by_sensor[tgt]), keep)
+      # sg at the encoder output: alignment gradients never reach E_j (paper §4.2).
+      z_v[name] = jax.lax.stop_gradient(model.encode_tokens(params, tgt, patches, keep))
+  if not target_from_full_pass:
+    z_v = trunk_by_length(model, params, z_v)
+  return {name: (model.predict(params, src, tgt, h[src], z_v[name], keep, mask), keep, mask)
+          for name, (src, tgt, keep, mask) in ids.items()}
+
+
+def align_losses(model: HTT, params, x_by_sensor, rng, *, target_from_full_pass=False):
+  """Eq. (2): per-ordered-pair latent prediction loss; gradients reach only T and P_ij."""
+  h = full_pass(model, params, x_by_sensor)
+  preds = align_predictions(model, params, x_by_sensor, h, rng,
+                            target_from_full_pass=target_from_full_pass)
+  out = {}
+  for src, tgt in model.ordered_pairs():
+    pred, _, mask = preds[predictor_name(src, tgt)]
+    # sg on the regression target prevents representation collapse (eq. 2).
+    target = jax.lax.stop_gradient(tokenizers.gather_tokens(h[tgt], mask))
+    out[predictor_name(src, tgt)] = losses.align_loss(pred, target)
+  return out
+
+
+def _mean(d):
+  return sum(d.values()) / len(d)
+
+
+# Parameter groups the alignment loss reaches: the encoders' outputs are under stop_gradient and
+# the decoders are not on its path, so its gradient w.r.t. every other group is exactly zero
+# (tests/test_step_semantics.py proves it) and is never formed.
+ALIGN_GRAD_GROUPS = ("trunk", "predictors")
+
+
+def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Callable:
+  """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
+
+  config: the run's ConfigDict (total_steps, optim, align_weight_max, align_hold_steps,
+  align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+
+  The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
+  the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
+  through the cond instead would make the alpha_t = 0 branch materialise zero residuals for the
+  whole alignment branch (measured on the CPU default at batch 32: the alpha_t = 0 step took
+  357 ms of CPU instead of 268 ms).
+  """
+  lr_schedule = schedules.learning_rate(config.optim, config.total_steps)
+  pair_names = [predictor_name(s, t) for s, t in model.ordered_pairs()]
+
+  def train_step(state: TrainState, batch, rng):
+    rng = jax.random.fold_in(rng, state.step)  # no rng state: resume is exact
+    mae_rng, align_rng = jax.random.split(rng)
+    x_by_sensor = flatten_batch(model, batch)
+    alpha = schedules.align_weight(state.step, weight_max=config.align_weight_max,
+                                   hold_steps=config.align_hold_steps,
+                                   ramp_steps=config.align_ramp_steps)
+
+    def mae_fn(params):
+      mae = mae_losses(model, params, x_by_sensor, mae_rng)
+      return _mean(mae), mae
+
+    (l_mae, mae), grads = jax.value_and_grad(mae_fn, has_aux=True)(state.params)
+    reached = {k: state.params[k] for k in ALIGN_GRAD_GROUPS}
+    frozen = {k: v for k, v in state.params.items() if k not in ALIGN_GRAD_GROUPS}
+
+    def align_branch(reached):
+      def weighted(reached):
+        align = align_losses(model, {**frozen, **reached}, x_by_sensor, align_rng,
+                             target_from_full_pass=config.align_target_from_full_pass)
+        return alpha * _mean(align), (_mean(align), align)
+
+      (_, (l_align, align)), g = jax.value_and_grad(weighted, has_aux=True)(reached)
+      return l_align, align, g
+
+    def align_off(reached):
+      zero = jnp.zeros((), jnp.float32)
+      return zero, {k: zero for k in pair_names}, jax.tree.map(jnp.zeros_like, reached)
+
+    if config.skip_align_when_off:
+      l_align, align, g_align = jax.lax.cond(alpha > 0, align_branch, align_off, reached)
+    else:
+      l_align, align, g_align = align_branch(reached)
+    grads = dict(grads, **{k: jax.tree.map(jnp.add, grads[k], g_align[k]) for k in ALIGN_GRAD_GROUPS})
+    loss = l_mae + alpha * l_align
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    # While alpha = 0 the predictors are frozen: no gradient, and no weight decay either.
+    updates["predictors"] = jax.tree.map(lambda u: jnp.where(alpha > 0, u, 0), updates["predictors"])
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, "mae": l_mae, "align": l_align, "alpha": alpha,
+               "lr": lr_schedule(state.step), "grad_norm": optax.global_norm(grads)}
+    metrics.update({f"mae/{k}": v for k, v in mae.items()})
+    metrics.update({f"align/{k}": v for k, v in align.items()})
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return train_step
