@@ -4,7 +4,8 @@
 
 For every sensor, on the stored windows (reference subtracted, nothing learned upstream):
   * classification (20 objects): softmax regression on pose-invariant raw statistics of the
-    window (see `features`) trained on the train fold, top-1 on the test fold; chance is 5 %;
+    window (`experiments.evaluation.raw_features.stored_features`) trained on the train fold,
+    top-1 on the test fold; chance is 5 %;
   * force (force rig): ridge regression of (fx, fy, fz) from the same features, test MAE per
     axis against predicting the train mean;
   * slip (slip rig): softmax regression of the slip class, test macro-F1 against always
@@ -26,58 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from data_pipelines.store import hpt_store
+from experiments.evaluation.raw_features import stored_features
 from htt_jax import sensors as sensor_registry
-
-
-def features(ds: hpt_store.HPTDataset, sensor: str, ids: np.ndarray, batch: int = 256) -> np.ndarray:
-  """[n, D] float32 raw, pose-invariant features of `sensor` for windows `ids`.
-
-  Optical: quantiles and a log histogram of the reference-subtracted grey level (how much of the
-  gel is touched and how deeply), its radial power spectrum in 8 bands (texture scale), the mean
-  colour change, and how much the image changes within the window (motion).
-  Taxel: sorted normal channels (load distribution without its position), total and spread of
-  the load, shear magnitude, per-axis vibration energy (first differences), all in window means.
-  """
-  spec = ds.sensor_specs[sensor]
-  out = []
-  for i in range(0, len(ids), batch):
-    part = ids[i:i + batch]
-    x = ds.read_frames(sensor, part).astype(np.float32)
-    ref = ds.read_references(sensor, part).astype(np.float32)
-    d = x - ref[:, None]
-    out.append(_optical_features(d) if spec.is_optical else _taxel_features(d))
-  return np.concatenate(out).astype(np.float32)
-
-
-def _optical_features(d: np.ndarray) -> np.ndarray:
-  n, t, h, w, _ = d.shape
-  mean = d.mean(1)                                   # [n, h, w, 3]
-  g = np.abs(mean).mean(-1).reshape(n, -1)           # grey change magnitude
-  q = np.quantile(g, [0.5, 0.75, 0.9, 0.95, 0.99, 1.0], axis=1).T
-  edges = np.array([0, 2, 4, 8, 16, 32, 64, 1e9])
-  hist = np.stack([((g >= a) & (g < b)).mean(1) for a, b in zip(edges[:-1], edges[1:])], 1)
-  spec = np.abs(np.fft.rfft2(mean.mean(-1))) ** 2    # [n, h, w//2+1]
-  fy = np.fft.fftfreq(h)[:, None]
-  fx = np.fft.rfftfreq(w)[None, :]
-  radius = np.sqrt(fx ** 2 + fy ** 2)
-  bands = np.linspace(0, 0.5, 9)
-  power = np.stack([spec[:, (radius >= a) & (radius < b)].mean(1) for a, b in zip(bands[:-1], bands[1:])], 1)
-  colour = np.concatenate([mean.mean((1, 2)), np.abs(mean).mean((1, 2))], 1)
-  motion = np.abs(d[:, -1] - d[:, 0]).mean((1, 2, 3))[:, None]
-  return np.concatenate([np.log1p(q), hist, np.log1p(power), colour, np.log1p(motion)], 1)
-
-
-def _taxel_features(d: np.ndarray) -> np.ndarray:
-  n, t, c = d.shape
-  v = d.reshape(n, t, c // 3, 3)
-  z = v[..., 2].mean(1)                              # [n, taxels]
-  zs = np.sort(z, axis=1)
-  total = z.sum(1, keepdims=True)
-  frac = zs / (np.abs(total) + 1e-6)
-  shear = np.hypot(v[..., 0], v[..., 1]).mean(1)
-  vib = np.abs(np.diff(v, axis=1)).mean((1, 2))      # [n, 3] high-frequency energy per axis
-  rng_ = (v.max(1) - v.min(1)).mean(1)               # [n, 3] change within the window
-  return np.concatenate([zs, frac, total, np.sort(shear, 1), np.log1p(vib), rng_], 1)
 
 
 def _standardise(train: np.ndarray, *others: np.ndarray):
@@ -147,7 +98,7 @@ def classification(ds, sensor: str, every: int) -> dict:
   te = _subsample(ds.windows("classification", "test", (sensor,)), ds, every)
   if not len(tr) or not len(te):
     return {"skipped": "no train/test windows"}
-  xtr, xte = _standardise(features(ds, sensor, tr), features(ds, sensor, te))
+  xtr, xte = _standardise(stored_features(ds, sensor, tr), stored_features(ds, sensor, te))
   ytr, yte = ds.labels(tr, sensor)["object_id"], ds.labels(te, sensor)["object_id"]
   w = softmax_regression(xtr, ytr, 20)
   return {"top1": round(float(np.mean(predict(w, xte) == yte)), 4), "train_top1":
@@ -160,7 +111,7 @@ def force(ds, sensor: str, every: int) -> dict:
   te = _subsample(ds.windows("force", "test", (sensor,)), ds, every)
   if not len(tr) or not len(te):
     return {"skipped": "no train/test windows"}
-  xtr, xte = _standardise(features(ds, sensor, tr), features(ds, sensor, te))
+  xtr, xte = _standardise(stored_features(ds, sensor, tr), stored_features(ds, sensor, te))
   ytr, yte = ds.labels(tr, sensor)["wrench"][:, :3], ds.labels(te, sensor)["wrench"][:, :3]
   pred = np.concatenate([xte, np.ones((len(xte), 1), np.float32)], 1) @ ridge(xtr, ytr)
   mae = np.abs(pred - yte).mean(0)
@@ -177,7 +128,7 @@ def slip(ds, sensor: str, every: int) -> dict:
   te = _subsample(ds.windows("slip", "test", (sensor,)), ds, every)
   if not len(tr) or not len(te):
     return {"skipped": "no train/test windows"}
-  xtr, xte = _standardise(features(ds, sensor, tr), features(ds, sensor, te))
+  xtr, xte = _standardise(stored_features(ds, sensor, tr), stored_features(ds, sensor, te))
   ytr, yte = ds.labels(tr, sensor)["slip"].astype(int), ds.labels(te, sensor)["slip"].astype(int)
   w = softmax_regression(xtr, ytr, 3, balanced=True)
   f1, per = macro_f1(yte, predict(w, xte), 3)
@@ -205,8 +156,8 @@ def run(data: Path, every: int = 2) -> dict:
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--data", help="an HPT dataset (default: simulate --preset into a temp folder)")
-  ap.add_argument("--preset", default="small")
-  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--preset", default="small", help="HPT-sim preset to simulate without --data")
+  ap.add_argument("--seed", type=int, default=0, help="simulator seed without --data")
   ap.add_argument("--every", type=int, default=2, help="use every n-th window of an episode")
   args = ap.parse_args(argv)
   t0 = time.perf_counter()

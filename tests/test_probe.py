@@ -40,6 +40,21 @@ def test_linear_probe_end_to_end_with_seeds(tiny_dataset, tmp_path):
   assert result["data"]["train_windows"] > 0
 
 
+def test_raw_signal_baseline_probes_the_stored_statistics(tiny_dataset):
+  from experiments.evaluation import raw_features
+  from experiments.evaluation.probe.data import load_task
+
+  data = load_task(tiny_dataset, "force", "xela", image_size=None)
+  method = probes.raw_method()
+  feats = method.features(data, "train")
+  store = hpt_store.open_dataset(tiny_dataset)
+  np.testing.assert_array_equal(feats, raw_features.stored_features(store, "xela", data.train.window_ids))
+  result, _ = probes.probe(method, data, default_config("linear", steps=50), [0], log=None)
+  assert result["method"] == "Raw" and result["model"] is None and result["summary"]["mae_3d"]["mean"] > 0
+  with pytest.raises(ValueError, match="linear probes only"):
+    probes.probe(method, data, FINETUNE, [0], log=None)
+
+
 def test_finetune_force_probe_of_a_backbone(tiny_dataset, tmp_path):
   bb_dir = tmp_path / "bb"
   backbone = make_backbone(tiny_dataset, bb_dir)

@@ -77,6 +77,48 @@ def test_mae_gradient_reaches_every_encoder_decoder_and_trunk(setup):
     assert np.all(leaf == 0)
 
 
+def test_mae_target_switch_keeps_or_removes_each_patchs_level():
+  rng = np.random.default_rng(0)
+  patches = jnp.asarray(rng.normal(size=(2, 3, 8)) * 3.0 + 5.0, jnp.float32)
+  # A prediction equal to the patches is perfect only for the raw target, and one equal to the
+  # norm-pix target only for norm-pix: the switch changes what is reconstructed.
+  assert float(losses.mae_loss(patches, patches, norm_pix_target=False)) == 0.0
+  assert float(losses.mae_loss(patches, patches, norm_pix_target=True)) > 1.0
+  normed = losses.norm_pix(patches)
+  assert float(losses.mae_loss(normed, patches, norm_pix_target=True)) == 0.0
+  # Scaling a patch (a harder press) leaves the norm-pix target unchanged, not the raw one.
+  np.testing.assert_allclose(losses.norm_pix(2 * patches), normed, atol=1e-5)
+
+
+def test_mae_losses_apply_the_target_per_family(setup):
+  _, model, params, x = setup
+  rng = jax.random.key(3)
+  both = ts.mae_losses(model, params, x, rng)
+  optical_only = ts.mae_losses(model, params, x, rng, ts.MaeSettings(norm_pix_families=("optical",)))
+  for sensor in both:
+    same = np.isclose(float(both[sensor]), float(optical_only[sensor]), rtol=1e-6)
+    assert same == model.spec(sensor).is_optical, sensor
+
+
+def test_tube_masking_masks_the_same_positions_at_every_time(setup):
+  _, model, _, _ = setup
+  tube = ts.MaeSettings(tube_masking=True)
+  for sensor in ("gsmini", "xela"):
+    spec, n = model.spec(sensor), model.num_tokens(sensor)
+    keep, mask = (np.asarray(a) for a in ts.mae_masks(model, sensor, jax.random.key(5), 4, tube))
+    assert keep.shape[1] + mask.shape[1] == n
+    for b in range(4):
+      assert sorted(np.concatenate([keep[b], mask[b]])) == list(range(n))
+    if spec.is_optical:  # positions (id mod S) masked at one time are masked at all of them
+      t = tokenizers.token_grid(spec, model.config.image_size)[0]
+      s = n // t
+      for b in range(4):
+        assert sorted(mask[b]) == sorted(p + k * s for p in set(mask[b] % s) for k in range(t))
+    else:  # taxel tokens are time patches: tube masking leaves them as random masking does
+      ref = [np.asarray(a) for a in ts.mae_masks(model, sensor, jax.random.key(5), 4)]
+      np.testing.assert_array_equal(mask, ref[1])
+
+
 def test_visible_target_tokens_ignore_masked_values(setup):
   _, model, params, x = setup
   rng = jax.random.key(4)

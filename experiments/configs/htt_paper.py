@@ -39,6 +39,13 @@ def get_config(arg=None):
   c.optim.b1 = 0.9  # not in the paper: MAE's Adam betas (DESIGN §5)
   c.optim.b2 = 0.95  # not in the paper: MAE's Adam betas (DESIGN §5)
 
+  # Eq. (1): "norm(.)" -- each masked patch's target standardised by its own mean and variance
+  # (MAE's norm-pix loss), for every sensor. A family left out reconstructs its patches as
+  # they are (normalised per channel by the store's statistics only).
+  c.mae_norm_pix_families = ("optical", "taxel")
+  # §3 / appendix: a random mask over a window's tokens (tubelets masked independently).
+  # True: the same patch positions masked at every time step (VideoMAE's tube masking).
+  c.mae_tube_masking = False
   c.align_weight_max = 0.1  # appendix Phased schedule: "fixed at alpha = 0.1"
   c.align_hold_steps = 0  # appendix Phased schedule: "initialized as 0 and linearly increase"
   c.align_ramp_steps = 20_000  # appendix Phased schedule: "for the first 20,000 steps"

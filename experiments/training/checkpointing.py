@@ -27,10 +27,14 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from data_pipelines.host_memory import aligned_empty
+from experiments.runtime.console import UsageError
 from htt_jax import backbone as backbone_lib
 
+# Set explicitly what read-only implies, so Orbax does not warn about each at every restore.
+READ_ONLY = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
 
-class CheckpointMismatch(ValueError):
+
+class CheckpointMismatch(UsageError):
   pass
 
 
@@ -48,7 +52,8 @@ def check_compatible(saved_shapes: dict, abstract_tree, where: str) -> None:
     lines = [f"{k}: checkpoint {saved_shapes[k]} vs model {want[k]}" for k in different[:5]]
     lines += [f"{k}: not in the checkpoint" for k in missing[:5]]
     raise CheckpointMismatch(f"{where} was written by another model shape ({len(different)} "
-                             f"parameters differ, {len(missing)} missing): " + "; ".join(lines))
+                             f"parameters differ, {len(missing)} missing; run with the config that wrote "
+                             f"it, or another workdir): " + "; ".join(lines[:3]))
 
 
 def checkpoint_dir(workdir) -> Path:
@@ -155,7 +160,7 @@ def _read_leaves(manager: ocp.CheckpointManager, step: int, layout: list[dict],
 def read_leaves(workdir, step: int) -> dict[str, np.ndarray]:
   """Every leaf of the train state saved at `step` in a run's workdir, by keystr path (numpy)."""
   manager = ocp.CheckpointManager(checkpoint_dir(workdir),
-                                  options=ocp.CheckpointManagerOptions(read_only=True))
+                                  options=READ_ONLY)
   layout = _read_meta(manager, step).get("layout")
   leaves = _read_leaves(manager, step, layout, {e["path"]: None for e in layout}, str(workdir))
   manager.close()
@@ -200,7 +205,7 @@ def _read_meta(manager: ocp.CheckpointManager, step: int) -> dict:
 
 def restore_full(directory: Path, abstract_state, data_iter, *, where: str):
   """Latest checkpoint of `directory` into (state, step); restores `data_iter` in place."""
-  manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
+  manager = ocp.CheckpointManager(directory, options=READ_ONLY)
   step = manager.latest_step()
   if step is None:
     raise FileNotFoundError(f"{where}: no complete checkpoint in {directory}")
@@ -233,7 +238,7 @@ def restore_params(source, abstract_params, *, where: str):
     found = backbone_lib.load_backbone(source).params
   else:
     directory = checkpoints_of(source)
-    manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
+    manager = ocp.CheckpointManager(directory, options=READ_ONLY)
     step = manager.latest_step()
     if step is None:
       raise FileNotFoundError(f"{where}: {source} is neither a backbone nor holds a complete checkpoint")

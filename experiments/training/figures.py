@@ -14,25 +14,28 @@ import numpy as np
 from experiments.runtime.files import write_bytes_atomic
 from htt_jax.model import tokenizers
 from htt_jax.model.htt import HTT
+from htt_jax.pretraining.train_step import MaeSettings, mae_masks
 
 
-def reconstruct(model: HTT, params, sensor: str, x, rng):
-  """(input, masked input, reconstruction) for a model-ready batch of one sensor.
+def reconstruct(model: HTT, params, sensor: str, x, rng, settings: MaeSettings = MaeSettings()):
+  """(input, masked input, reconstruction) for a model-ready batch of one sensor, masked as in
+  training (`settings`).
 
-  The decoder predicts norm-pix patches; they are mapped back with each true patch's mean and
-  standard deviation, as in MAE's visualisations. Visible patches are shown as they are.
+  Norm-pix predictions are mapped back with each true patch's mean and standard deviation, as in
+  MAE's visualisations; raw-target predictions are shown as they are, like the visible patches.
   """
   spec = model.spec(sensor)
   patches = tokenizers.patchify(spec, x)
-  b, n, _ = patches.shape
-  keep, mask = tokenizers.random_masking(rng, b, n, spec.mae_mask_ratio)
+  b = patches.shape[0]
+  keep, mask = mae_masks(model, sensor, rng, b, settings)
   z = model.trunk(params, model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches, keep), keep))
   pred = model.decode(params, sensor, z, keep, mask)
-  true_masked = tokenizers.gather_tokens(patches, mask)
-  mean = true_masked.mean(-1, keepdims=True)
-  std = jnp.sqrt(true_masked.var(-1, keepdims=True) + 1e-6)
+  if settings.norm_pix(spec):
+    true_masked = tokenizers.gather_tokens(patches, mask)
+    mean = true_masked.mean(-1, keepdims=True)
+    pred = pred * jnp.sqrt(true_masked.var(-1, keepdims=True) + 1e-6) + mean
   rows = jnp.arange(b)[:, None]
-  recon = patches.at[rows, mask].set(pred * std + mean)
+  recon = patches.at[rows, mask].set(pred)
   masked = patches.at[rows, mask].set(0.0)
   shape = x.shape[1:]
   return x, tokenizers.unpatchify(spec, masked, shape), tokenizers.unpatchify(spec, recon, shape)
@@ -129,10 +132,10 @@ def save_loss_curves(path, records: list[dict]) -> Path | None:
   return path
 
 
-def reconstruct_fn(model: HTT):
+def reconstruct_fn(model: HTT, settings: MaeSettings = MaeSettings()):
   """A jitted `(params, sensor_batches, rng) -> {sensor: (input, masked, recon)}`."""
   def fn(params, x_by_sensor, rng):
-    return {s: reconstruct(model, params, s, x, jax.random.fold_in(rng, i))
+    return {s: reconstruct(model, params, s, x, jax.random.fold_in(rng, i), settings)
             for i, (s, x) in enumerate(sorted(x_by_sensor.items()))}
   return jax.jit(fn)
 
@@ -147,7 +150,8 @@ class TrainingReconstructions:
   mesh works.
   """
 
-  def __init__(self, model: HTT, abstract_params, replicated, samples: int = 2):
+  def __init__(self, model: HTT, abstract_params, replicated, samples: int = 2,
+               settings: MaeSettings = MaeSettings()):
     self.model, self.samples, self.replicated = model, samples, replicated
     sensors = [s for pair in model.pairs for s in pair]
     x = {s: jax.ShapeDtypeStruct((samples,) + model.window_shape(s), jnp.float32, sharding=replicated)
@@ -156,7 +160,7 @@ class TrainingReconstructions:
     key = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated)
     self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="figures")
     self._compiled = self._worker.submit(
-        lambda: reconstruct_fn(model).lower(abstract_params, x, key).compile())
+        lambda: reconstruct_fn(model, settings).lower(abstract_params, x, key).compile())
     self._drawn: concurrent.futures.Future | None = None
 
   def save(self, path, params, x_by_sensor: dict, rng, step: int) -> None:

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from experiments.runtime import allocator
+from experiments.runtime.console import UsageError
 from experiments.training import checkpointing, config_validation, figures, sharding
 from experiments.training.metrics_writer import MetricsWriter, read_metrics
 from experiments.training.model_summary import build_model
@@ -67,10 +68,10 @@ def open_store(cfg, root: Path):
   try:
     dataset = hpt_store.open_dataset(root)
   except Exception as e:  # any failure to open means: not a usable store
-    raise ValueError(f"config.data.root={str(root)!r} is not an HPT store: {e}") from e
+    raise UsageError(f"config.data.root={str(root)!r} is not an HPT store: {e}") from e
   missing = [s for s in cfg.sensors if s not in dataset.sensor_specs]
   if missing:
-    raise ValueError(f"config.data.root={str(root)!r}: the store has no sensor(s) {missing}; "
+    raise UsageError(f"config.data.root={str(root)!r}: the store has no sensor(s) {missing}; "
                      f"it has {sorted(dataset.sensor_specs)}")
   return dataset
 
@@ -198,7 +199,8 @@ def train(cfg, workdir) -> dict:
       f"{jax.process_count()} process(es); host allocator {allocator.loaded()}")
   meta = checkpointing.meta_json(cfg)
   writer = MetricsWriter(workdir, enabled=primary, resume_step=start)
-  recon = (figures.TrainingReconstructions(model, abstract.params, sharding.replicated(mesh))
+  recon = (figures.TrainingReconstructions(model, abstract.params, sharding.replicated(mesh),
+                                           settings=ts.MaeSettings.from_config(cfg))
            if cfg.figure_every and jax.process_count() == 1 else None)
   base_key = jax.random.key(cfg.seed)
   pending: list[tuple[int, dict]] = []

@@ -65,6 +65,20 @@ def random_masking(rng, batch: int, num_tokens: int, ratio: float):
   return ids_BxN[:, : num_tokens - m], ids_BxN[:, num_tokens - m:]
 
 
+def tube_masking(rng, batch: int, time_tokens: int, num_tokens: int, ratio: float):
+  """Random masking of token *positions*, the same at every time step (VideoMAE's tube masking):
+  a masked patch is then never visible at a neighbouring time, where it could be copied from.
+
+  Token ids are time-major (`patchify`: id = t * S + s, S = num_tokens // time_tokens). Returns
+  keep_ids_BxK, mask_ids_BxM like `random_masking`, with M = time_tokens * round(ratio * S).
+  """
+  s = num_tokens // time_tokens
+  keep_s, mask_s = random_masking(rng, batch, s, ratio)
+  offsets = (jnp.arange(time_tokens, dtype=jnp.int32) * s)[None, :, None]
+  return ((offsets + keep_s[:, None, :]).reshape(batch, -1),
+          (offsets + mask_s[:, None, :]).reshape(batch, -1))
+
+
 def gather_tokens(x_BxNxD, ids_BxK):
   """x[b, ids[b]] for every sample: [B, N, D], [B, K] -> [B, K, D]."""
   return jnp.take_along_axis(x_BxNxD, ids_BxK[..., None], axis=1)

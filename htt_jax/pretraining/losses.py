@@ -13,9 +13,14 @@ def norm_pix(patches_BxMxP, eps: float = 1e-6):
   return (patches - mean) / jnp.sqrt(var + eps)
 
 
-def mae_loss(pred_BxMxP, target_patches_BxMxP):
-  """MSE on the masked patches against their norm-pix target."""
-  diff = pred_BxMxP.astype(jnp.float32) - norm_pix(target_patches_BxMxP)
+def mae_loss(pred_BxMxP, target_patches_BxMxP, *, norm_pix_target: bool = True):
+  """MSE on the masked patches against their norm-pix target (paper eq. 1), or against the
+  patches as they are (already normalised per channel with the store's statistics), which keeps
+  each patch's level and scale: for a taxel patch, the load."""
+  target = target_patches_BxMxP.astype(jnp.float32)
+  if norm_pix_target:
+    target = norm_pix(target)
+  diff = pred_BxMxP.astype(jnp.float32) - target
   return jnp.mean(diff * diff)
 
 

@@ -14,6 +14,7 @@ have the same length (the two optical sensors) are concatenated along the batch 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable
 
 import flax
@@ -72,14 +73,45 @@ def trunk_by_length(model: HTT, params, tokens: dict) -> dict:
   return {key: out[key] for key in tokens}
 
 
-def mae_losses(model: HTT, params, x_by_sensor, rng) -> dict[str, jax.Array]:
-  """Eq. (1): per-sensor masked reconstruction loss."""
+@dataclasses.dataclass(frozen=True)
+class MaeSettings:
+  """How the MAE objective masks and what it reconstructs (config keys `mae_*`).
+
+  norm_pix_families: sensor families whose target is each patch standardised by itself (eq. 1's
+    norm(.)); the others reconstruct the patches as they are (store-normalised per channel).
+  tube_masking: optical sensors mask the same patch positions at every time step
+    (`tokenizers.tube_masking`) instead of tokens independently.
+  """
+
+  norm_pix_families: tuple[str, ...] = ("optical", "taxel")
+  tube_masking: bool = False
+
+  @classmethod
+  def from_config(cls, config) -> "MaeSettings":
+    return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking))
+
+  def norm_pix(self, spec) -> bool:
+    return spec.family in self.norm_pix_families
+
+
+def mae_masks(model: HTT, sensor: str, rng, batch: int, settings: MaeSettings = MaeSettings()):
+  """(keep_ids, mask_ids) of one sensor's MAE mask at its `mae_mask_ratio`."""
+  spec, n = model.spec(sensor), model.num_tokens(sensor)
+  if settings.tube_masking and spec.is_optical:
+    time_tokens = tokenizers.token_grid(spec, model.config.image_size)[0]
+    return tokenizers.tube_masking(rng, batch, time_tokens, n, spec.mae_mask_ratio)
+  return tokenizers.random_masking(rng, batch, n, spec.mae_mask_ratio)
+
+
+def mae_losses(model: HTT, params, x_by_sensor, rng,
+               settings: MaeSettings = MaeSettings()) -> dict[str, jax.Array]:
+  """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`)."""
   patches, ids, visible = {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
     patches[sensor] = tokenizers.patchify(spec, x)
-    b, n, _ = patches[sensor].shape
-    keep, mask = tokenizers.random_masking(_sensor_rng(rng, model, sensor), b, n, spec.mae_mask_ratio)
+    keep, mask = mae_masks(model, sensor, _sensor_rng(rng, model, sensor), patches[sensor].shape[0],
+                           settings)
     ids[sensor] = (keep, mask)
     visible[sensor] = model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches[sensor], keep),
                                           keep)
@@ -87,7 +119,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng) -> dict[str, jax.Array]:
   out = {}
   for sensor, (keep, mask) in ids.items():
     pred = model.decode(params, sensor, z_v[sensor], keep, mask)
-    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches[sensor], mask))
+    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches[sensor], mask),
+                                  norm_pix_target=settings.norm_pix(model.spec(sensor)))
   return out
 
 
@@ -151,8 +184,8 @@ ALIGN_GRAD_GROUPS = ("trunk", "predictors")
 def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Callable:
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
-  config: the run's ConfigDict (total_steps, optim, align_weight_max, align_hold_steps,
-  align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+  config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking, align_weight_max,
+  align_hold_steps, align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
   the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
@@ -161,6 +194,7 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
   357 ms of CPU instead of 268 ms).
   """
   lr_schedule = schedules.learning_rate(config.optim, config.total_steps)
+  mae_settings = MaeSettings.from_config(config)
   pair_names = [predictor_name(s, t) for s, t in model.ordered_pairs()]
 
   def train_step(state: TrainState, batch, rng):
@@ -172,7 +206,7 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
                                    ramp_steps=config.align_ramp_steps)
 
     def mae_fn(params):
-      mae = mae_losses(model, params, x_by_sensor, mae_rng)
+      mae = mae_losses(model, params, x_by_sensor, mae_rng, mae_settings)
       return _mean(mae), mae
 
     (l_mae, mae), grads = jax.value_and_grad(mae_fn, has_aux=True)(state.params)

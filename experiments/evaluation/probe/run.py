@@ -51,14 +51,16 @@ def scratch_params(model: HTT, seed: int) -> dict:
 
 @dataclasses.dataclass
 class Method:
-  """What is probed: a name for tables, the model, and params per seed (fixed or random)."""
+  """What is probed: a name for tables, the model, and params per seed (fixed or random); or,
+  for a raw-signal baseline, no model and `features(data, fold) -> [n, F]` (linear probes only)."""
 
   name: str
-  model: HTT
-  params_for_seed: Callable[[int], dict]
+  model: HTT | None
+  params_for_seed: Callable[[int], dict] | None
   norm_stats: tuple | None  # inputs are normalised with these (None: the store's)
-  source: str  # backbone directory or "scratch"
+  source: str  # backbone directory, "scratch" or "raw"
   fixed: bool  # the same params for every seed (a pretrained backbone)
+  features: Callable[[TaskData, str], np.ndarray] | None = None
 
 
 def backbone_method(backbone: Backbone, sensor: str, name: str, source: str = "") -> Method:
@@ -71,6 +73,19 @@ def backbone_method(backbone: Backbone, sensor: str, name: str, source: str = ""
   params = backbone.params
   return Method(name, backbone.model, lambda seed: params, backbone.norm_stats[sensor],
                 source or name, fixed=True)
+
+
+def raw_method(name: str = "Raw") -> Method:
+  """The raw-signal baseline: `experiments.evaluation.raw_features.stored_features` (pose-invariant
+  statistics of the stored windows, the features of `benchmarks.sim_learnability`)."""
+  from data_pipelines.store import hpt_store
+  from experiments.evaluation import raw_features
+
+  def features(data: TaskData, fold: str) -> np.ndarray:
+    ds = hpt_store.open_dataset(data.data_dir)
+    return raw_features.stored_features(ds, data.sensor, getattr(data, fold).window_ids)
+
+  return Method(name, None, None, None, "raw", fixed=True, features=features)
 
 
 def scratch_method(config: ModelConfig, spec, name: str = "Scratch") -> Method:
@@ -91,14 +106,17 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
   feats = None
   if cfg.mode == "finetune" and cfg.head == "lp" and lp_config is None:
     lp_config = default_config("linear", class_balance=cfg.class_balance)
+  if method.features is not None and cfg.mode != "linear":
+    raise ValueError(f"{method.name}: raw-signal features take linear probes only, not {cfg.mode!r}")
   for seed in seeds:
-    params = method.params_for_seed(seed)
+    params = method.params_for_seed(seed) if method.params_for_seed is not None else None
     linear_cfg = cfg if cfg.mode == "linear" else lp_config if cfg.head == "lp" else None
     if linear_cfg is not None and (feats is None or not method.fixed):
       folds = {"train": data.train, "test": data.test}
       if linear_cfg.weight_decay_grid and data.val is not None:
         folds["val"] = data.val
-      feats = {k: pooled_features(method.model, params, sensor, f.x, cfg.eval_batch)
+      feats = {k: (method.features(data, k) if method.features is not None else
+                   pooled_features(method.model, params, sensor, f.x, cfg.eval_batch))
                for k, f in folds.items()}
     if linear_cfg is not None:
       run = train_linear(data, feats["train"], feats["test"], linear_cfg, seed,
@@ -123,7 +141,7 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
   result = {
       "method": method.name, "backbone": method.source, "task": task.name, "sensor": sensor,
       "mode": cfg.mode, "seeds": list(seeds), "config": dataclasses.asdict(cfg),
-      "model": dataclasses.asdict(method.model.config),
+      "model": dataclasses.asdict(method.model.config) if method.model is not None else None,
       "data": {"dir": data.data_dir, "train_windows": len(data.train), "test_windows": len(data.test),
                "val_windows": len(data.val) if data.val is not None else 0,
                "class_names": list(data.class_names),

@@ -136,7 +136,9 @@ def all_tables(results, sensors, meta) -> str:
   fto = scale.get("finetune_optical") or ft
   methods = ["Scratch", "MAE", "HTT"]
   labels = {"MAE": "MAE (ours)", "HTT": "HTT (ours)"}
-  lin_labels = {"Scratch": "Random weights", "MAE": "MAE (ours)", "HTT": "HTT (ours)"}
+  lin_labels = {"Scratch": "Random weights", "MAE": "MAE (ours)", "HTT": "HTT (ours)",
+                "Raw": "Raw-signal statistics"}
+  lin_methods = ["Raw", *methods]
   parts = [
       f"# HTT tables reproduced on simulated data (scale `{scale['name']}`)",
       "",
@@ -146,7 +148,9 @@ def all_tables(results, sensors, meta) -> str:
       f"{ft['batch_size']} windows at lr {ft['lr']:g} for taxel sensors, {fto['steps']} x "
       f"{fto['batch_size']} at lr {fto['lr']:g} for optical ones. Linear probe (frozen "
       f"backbone, standardised mean-pooled tokens): {scale['linear_seeds']} seeds x {lin['steps']} "
-      f"steps x {lin['batch_size']}. Scratch = the same E_i + T architecture randomly initialised per "
+      f"steps x {lin['batch_size']}; Raw-signal statistics = the same linear probe on pose-invariant "
+      f"statistics of the stored windows (`experiments.evaluation.raw_features`). "
+      f"Scratch = the same E_i + T architecture randomly initialised per "
       f"seed and trained with the head. Mean ± std over seeds (std with ddof = 1); Overall = mean "
       f"over the four sensors per seed. T3 and SITR (external optical-only models pretrained on real "
       f"data) are not reproduced. Wall time of this invocation {meta['wall_seconds'] / 60:.1f} min "
@@ -163,12 +167,12 @@ def all_tables(results, sensors, meta) -> str:
       full_table(results, "finetune", methods, sensors, "slip", SLIP_ROWS, labels),
       "", f"Slip test windows per class (static/incipient/slide): {_slip_support(results, sensors)}.",
       "", "## Linear probes (frozen backbone) — classification, %", "",
-      method_by_sensor_table(results, "linear", methods, sensors, "classification", "accuracy",
+      method_by_sensor_table(results, "linear", lin_methods, sensors, "classification", "accuracy",
                              lin_labels),
       "", "## Linear probes — force and slip", "",
-      table_2(results, "linear", methods, sensors, lin_labels),
+      table_2(results, "linear", lin_methods, sensors, lin_labels),
       "", "## Linear probes — slip per class (F1, %)", "",
-      full_table(results, "linear", methods, sensors, "slip", SLIP_ROWS, lin_labels),
+      full_table(results, "linear", lin_methods, sensors, "slip", SLIP_ROWS, lin_labels),
   ]
   unseen = meta.get("unseen") or {}
   if unseen:

@@ -1,0 +1,155 @@
+"""Where does what the raw signal holds get lost? Linear probes of one task and sensor on several
+feature sets of the same windows; prints JSON.
+
+  python -m benchmarks.readout --data DIR --backbone DIR [--sensors xela,gsmini]
+      [--tasks classification,force] [--seeds 3] [--out F.json]
+
+Feature sets, each probed with the project's validated linear probe (`train_linear`: AdamW,
+weight decay chosen on the val fold, test fold reported; a seed sets head init and batch order):
+  raw_stored   `experiments.evaluation.raw_features.stored_features` of the stored windows (full
+               resolution; `benchmarks.sim_learnability`'s baselines);
+  raw_input    the same statistics of what the model is fed (resized, then un-normalised back to
+               reference-subtracted units): the gap to raw_stored is what the input loses;
+  raw_channels the model's input summarised per channel: taxel, each channel's mean and standard
+               deviation over the window; optical, the window's mean and standard deviation over
+               time, average-pooled to 8 x 8 x 3 (positions kept, nothing pose-invariant);
+  <net>/<readout>, net = backbone or random (the same architecture at init, seed 0):
+               mean     mean over tokens of T(E_i(x)) (the probes' read-out);
+               max      max over tokens of T(E_i(x));
+               meanmax  both, concatenated;
+               encoder  mean over tokens of E_i(x), before the trunk;
+               prenorm  mean over tokens of the last trunk block's output, before the trunk's
+                        final layer norm (which sets every token's scale to one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.evaluation import raw_features
+from experiments.evaluation.probe import run as probes
+from experiments.evaluation.probe.data import TaskData, load_task
+from experiments.evaluation.probe.train import default_config, train_linear
+from experiments.runtime.files import write_json_atomic
+from htt_jax.backbone import load_backbone
+from htt_jax.encode import sensor_params, single_sensor_model
+from htt_jax.model import blocks, tokenizers
+from htt_jax.model.htt import HTT, all_ids
+
+READOUTS = ("mean", "max", "meanmax", "encoder", "prenorm")
+HEADLINE = {"classification": "accuracy", "force": "mae_3d", "slip": "macro_f1"}
+
+
+@functools.lru_cache(maxsize=8)
+def _readout_fn(model: HTT, sensor: str):
+  def fn(params, x):
+    patches = tokenizers.patchify(model.spec(sensor), x)
+    enc = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
+    z, state = model.trunk_module().apply(
+        {"params": params["trunk"]}, enc, capture_intermediates=lambda mdl, _: isinstance(mdl, blocks.Block))
+    z = z.astype(jnp.float32)
+    last = state["intermediates"][f"block{model.config.trunk_depth - 1}"]["__call__"][0]
+    mean, mx = z.mean(1), z.max(1)
+    return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
+            "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1)}
+  return jax.jit(fn)
+
+
+def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
+  """{readout: [n, F]} for model-ready windows x (padded to whole batches: one compile)."""
+  fn, p = _readout_fn(single_sensor_model(model, sensor), sensor), sensor_params(params, sensor)
+  parts = []
+  for i in range(0, len(x), batch):
+    chunk = x[i:i + batch]
+    pad = batch - len(chunk)
+    if pad:
+      chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
+    out = jax.device_get(fn(p, chunk))
+    parts.append({k: v[:batch - pad] for k, v in out.items()})
+  return {k: np.concatenate([part[k] for part in parts]) for k in READOUTS}
+
+
+def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds) -> dict:
+  cfg = default_config("linear")
+  metric = HEADLINE[data.task.name]
+  runs = [train_linear(data, feats["train"], feats["test"], cfg, seed, feats_val=feats.get("val"))
+          for seed in seeds]
+  values = [r["metrics"][metric] for r in runs]
+  return {"metric": metric, "mean": float(np.mean(values)), "std": float(np.std(values)),
+          "values": [float(v) for v in values], "dim": int(feats["train"].shape[1]),
+          "weight_decays": [r["weight_decay"] for r in runs]}
+
+
+def run(data_dir, backbone_dir, sensors, tasks, seeds, log=print) -> dict:
+  bb = load_backbone(backbone_dir)
+  out = {"data": str(data_dir), "backbone": str(backbone_dir), "seeds": list(seeds),
+         "image_size": bb.model.config.image_size, "results": {}}
+  for task in tasks:
+    for sensor in sensors:
+      t0 = time.perf_counter()
+      data = load_task(data_dir, task, sensor, image_size=bb.model.config.image_size,
+                       norm_stats=bb.norm_stats[sensor])
+      folds = {"train": data.train, "test": data.test, **({"val": data.val} if data.val else {})}
+      spec = bb.model.spec(sensor)
+      raw = probes.raw_method()
+      sets = {"raw_stored": {k: raw.features(data, k) for k in folds},
+              "raw_input": {k: raw_features.input_features(spec, f.x, bb.norm_stats[sensor])
+                            for k, f in folds.items()},
+              "raw_channels": {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}}
+      random = probes.scratch_params(probes.scratch_model(bb.model.config, spec), 0)
+      for net, params in (("backbone", bb.params), ("random", random)):
+        per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
+        for r in READOUTS:
+          sets[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}
+      res = {name: probe_features(data, feats, seeds) for name, feats in sets.items()}
+      out["results"][f"{task}/{sensor}"] = res
+      log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
+          f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))
+  return out
+
+
+def markdown(res: dict) -> str:
+  """One row per task/sensor, one column per feature set: mean ± std over seeds."""
+  keys = list(next(iter(res["results"].values())))
+  lines = ["| task/sensor | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+  for name, row in res["results"].items():
+    digits = 3 if row[keys[0]]["metric"].startswith("mae") else 1
+    lines.append(f"| {name} | " + " | ".join(f"{row[k]['mean']:.{digits}f}±{row[k]['std']:.{digits}f}"
+                                              for k in keys) + " |")
+  return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(prog="python -m benchmarks.readout", description=__doc__.split("\n\n")[0])
+  ap.add_argument("--data", help="HPT store with the task splits")
+  ap.add_argument("--backbone", help="exported backbone directory")
+  ap.add_argument("--sensors", default="xela,tac02,dtact9,gsmini", help="comma-separated sensors to probe")
+  ap.add_argument("--tasks", default="classification,force", help="comma-separated downstream tasks")
+  ap.add_argument("--seeds", type=int, default=3, help="probe seeds 0..N-1 per feature set (mean ± std)")
+  ap.add_argument("--out", default=None, help="also write the JSON here")
+  ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
+  args = ap.parse_args(argv)
+  if args.markdown:
+    print(markdown(json.loads(open(args.markdown).read())))
+    return 0
+  res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
+            list(range(args.seeds)), log=lambda s: print(s, file=sys.stderr, flush=True))
+  print(json.dumps(res, indent=1))
+  if args.out:
+    write_json_atomic(args.out, res)
+  return 0
+
+
+if __name__ == "__main__":
+  from experiments.runtime.allocator import use_tcmalloc
+
+  use_tcmalloc()
+  sys.exit(main())
