@@ -84,7 +84,8 @@ def measure(cfg, *, repeats: int, data_root: str = "") -> dict:
 
 
 def _define_flags():
-  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
+  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config whose events are timed",
+                                  lock_config=True)
   flags.DEFINE_integer("repeats", 4, "saves and figures timed (the first includes one-time costs)")
   flags.DEFINE_string("data_root", "", "HPT store (default: cached small, else a fresh tiny)")
   flags.DEFINE_bool("json", False, "print only the JSON result")

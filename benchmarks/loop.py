@@ -287,7 +287,8 @@ def measure(cfg, *, steps: int, skip: int, probe_every: int, probe_repeats: int,
 
 def _define_flags():
   """Command-line flags (defined only when run as a program)."""
-  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
+  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config whose loop is timed",
+                                  lock_config=True)
   flags.DEFINE_integer("steps", 280, "loop steps (config.total_steps is set to this)")
   flags.DEFINE_integer("skip", 20, "steps left out of the window (compilation, warm-up)")
   flags.DEFINE_integer("probe_every", 25, "steps between in-run timings of the bare step")

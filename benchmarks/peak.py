@@ -99,10 +99,11 @@ def measure(dtypes=("float32", "bfloat16"), sizes=(512, 1024, 2048), repeats: in
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("--dtypes", default="float32,bfloat16")
+  parser.add_argument("--dtypes", default="float32,bfloat16",
+                      help="comma-separated dtypes (bfloat16 skipped on CPUs without native support)")
   parser.add_argument("--sizes", default="512,1024,2048", help="square matmul sides")
-  parser.add_argument("--repeats", type=int, default=10)
-  parser.add_argument("--no_model_shapes", action="store_true")
+  parser.add_argument("--repeats", type=int, default=10, help="timed calls per matmul (median taken after 2 warm-ups)")
+  parser.add_argument("--no_model_shapes", action="store_true", help="skip the step's model-shaped matmuls")
   args = parser.parse_args(argv)
   result = measure(tuple(args.dtypes.split(",")), tuple(int(s) for s in args.sizes.split(",")),
                    args.repeats, model_shapes=not args.no_model_shapes)

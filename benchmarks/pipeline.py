@@ -124,11 +124,12 @@ def measure(root, preset, workers, batches, warmup, read_threads, cache_bytes):
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--dataset", default="", help="existing HPT store (default: synthetic)")
-  parser.add_argument("--presets", default="cpu,paper")
-  parser.add_argument("--workers", default="0,2")
-  parser.add_argument("--read_threads", type=int, default=2)
+  parser.add_argument("--presets", default="cpu,paper", help=f"comma-separated presets ({', '.join(PRESETS)})")
+  parser.add_argument("--workers", default="0,2",
+                      help="comma-separated grain worker process counts (0: read in this process)")
+  parser.add_argument("--read_threads", type=int, default=2, help="grain read threads per process")
   parser.add_argument("--batches", type=int, default=30, help="timed batches (paper: a third)")
-  parser.add_argument("--warmup", type=int, default=3)
+  parser.add_argument("--warmup", type=int, default=3, help="untimed batches first (worker start-up, cache fill)")
   parser.add_argument("--cache_mib", type=int, default=pipeline.STREAM_CACHE_BYTES // 2**20,
                       help="the reader's stream cache per process (0: read every window)")
   parser.add_argument("--episodes", type=int, default=24, help="synthetic episodes (half per pair)")

@@ -82,9 +82,9 @@ def generate_throughput(preset: str, workers: int | None, seed: int) -> dict:
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default="small")
-  ap.add_argument("--workers", type=int, default=None)
-  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--preset", default="small", help="HPT-sim preset (tiny, small, large)")
+  ap.add_argument("--workers", type=int, default=None, help="generate: processes (default: all cores)")
+  ap.add_argument("--seed", type=int, default=0, help="generate: simulator seed")
   ap.add_argument("--skip-generate", action="store_true", help="only the per-sensor render figures")
   args = ap.parse_args(argv)
   from data_pipelines.sim import simulator

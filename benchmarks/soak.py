@@ -247,15 +247,16 @@ def _write_json(path: Path, obj) -> None:
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--minutes", type=float, default=30.0)
-  ap.add_argument("--checkpoint_every", type=int, default=20)
-  ap.add_argument("--keep", type=int, default=3)
-  ap.add_argument("--log_every", type=int, default=10)
-  ap.add_argument("--sample_s", type=float, default=10.0)
-  ap.add_argument("--data_root", default=str(DEFAULT_DATA))
+  ap.add_argument("--minutes", type=float, default=30.0, help="training time before SIGTERM, in minutes")
+  ap.add_argument("--checkpoint_every", type=int, default=20, help="steps between checkpoints")
+  ap.add_argument("--keep", type=int, default=3, help="checkpoints kept (config.keep_checkpoints)")
+  ap.add_argument("--log_every", type=int, default=10, help="steps between metrics lines (config.log_every)")
+  ap.add_argument("--sample_s", type=float, default=10.0, help="seconds between samples")
+  ap.add_argument("--data_root", default=str(DEFAULT_DATA), help="HPT store to train on (never generated here)")
   ap.add_argument("--workdir", default="", help="default: a temporary folder, removed afterwards")
   ap.add_argument("--name", default="soak", help="results file stem under benchmarks/results/")
-  ap.add_argument("--wait_data_s", type=float, default=3600.0)
+  ap.add_argument("--wait_data_s", type=float, default=3600.0,
+                  help="seconds to wait for the store's manifest.json before giving up")
   args = ap.parse_args(argv)
 
   sys.path.insert(0, str(REPO))

@@ -221,7 +221,8 @@ def _summary_lines(res: dict) -> list[str]:
 def _define_flags():
   """Command-line flags (defined only when run as a program, so other benchmarks can import
   this module's functions)."""
-  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
+  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config whose step is timed",
+                                  lock_config=True)
   flags.DEFINE_bool("json", False, "print only the JSON result")
   flags.DEFINE_integer("steps", 12, "timed steps per phase (median over them; at least 10)")
   flags.DEFINE_integer("warmup", 3, "untimed steps per phase before timing")

@@ -85,8 +85,9 @@ def _run(tree: str, runner: str, config: str, out: str) -> None:
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--rev", required=True, help="git revision to compare against")
-  parser.add_argument("--config", default="experiments/configs/htt_tiny.py")
-  parser.add_argument("--atol", type=float, default=1e-6)
+  parser.add_argument("--config", default="experiments/configs/htt_tiny.py",
+                      help="config file, relative to the repository root")
+  parser.add_argument("--atol", type=float, default=1e-6, help="largest parameter difference allowed")
   args = parser.parse_args(argv)
   here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   with tempfile.TemporaryDirectory(prefix="htt-equivalence-") as tmp:

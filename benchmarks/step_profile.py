@@ -204,7 +204,8 @@ def _lines(r: dict) -> list[str]:
 def _define_flags():
   """Command-line flags (defined only when run as a program, so other benchmarks can import
   this module's functions)."""
-  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", lock_config=True)
+  config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config whose step is traced",
+                                  lock_config=True)
   flags.DEFINE_string("phase", "align", "align (alpha > 0) or mae (alpha = 0)")
   flags.DEFINE_integer("steps", 3, "traced steps")
   flags.DEFINE_integer("top", 25, "ops listed individually")

@@ -19,11 +19,11 @@ def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m data_pipelines.simulate", description=__doc__,
                                formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--out", required=True, help="dataset directory to create")
-  ap.add_argument("--preset", default="small", choices=sorted(simulator.PRESETS))
-  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--preset", default="small", choices=sorted(simulator.PRESETS), help="dataset size")
+  ap.add_argument("--seed", type=int, default=0, help="random seed (the same seed gives identical arrays)")
   ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
   ap.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
-  ap.add_argument("--no-progress", action="store_true")
+  ap.add_argument("--no-progress", action="store_true", help="no progress bar")
   args = ap.parse_args(argv)
   try:
     path = simulator.generate(args.out, preset=args.preset, seed=args.seed, workers=args.workers,

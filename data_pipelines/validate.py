@@ -18,7 +18,7 @@ from data_pipelines.store.validate import validate
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("dataset_dir")
+  parser.add_argument("dataset_dir", help="HPT dataset directory")
   parser.add_argument("--quick", action="store_true", help="skip reading the chunk data")
   parser.add_argument("--json", action="store_true", help="print the problems as JSON")
   args = parser.parse_args(argv)

@@ -1,6 +1,6 @@
 """The programs, and the libraries only programs need.
 
-  pretrain, export, probe, adapt, reproduce, model_summary   `python -m experiments.<name>`
+  pretrain, export, probe, adapt, reproduce, inspect, model_summary   `python -m experiments.<name>`
   configs/     ml_collections configs: htt_paper (the paper's numbers), htt_cpu, htt_tiny
   training/    the pretraining loop, checkpoints, sharding, metrics, figures
   evaluation/  probes, reproduction, adaptation

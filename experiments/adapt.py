@@ -1,4 +1,4 @@
-"""Give a pretrained backbone a sensor it has never seen (paper Q5).
+r"""Give a pretrained backbone a sensor it has never seen (paper Q5).
 
 Adaptation (a new encoder + decoder trained with the MAE loss against the frozen trunk):
   python -m experiments.adapt --backbone runs/htt_cpu/backbone --sensor gelsight \
@@ -11,7 +11,8 @@ OUT is a backbone directory (probe it with `experiments.probe --backbone OUT`); 
 writes OUT/adaptation/metrics.json (MAE loss curve) and OUT/adaptation/reconstructions.png.
 """
 
-from absl import app, flags
+
+from absl import flags
 
 flags.DEFINE_string("backbone", None, "pretrained backbone directory", required=True)
 flags.DEFINE_string("sensor", None, "the new sensor (must be in the store)", required=True)
@@ -31,6 +32,8 @@ flags.DEFINE_enum("zero_shot_norm", "source", ["source", "target"],
 def main(argv):
   del argv
   f = flags.FLAGS
+  from experiments.runtime import console
+  console.configure("adapt", f.out.rstrip("/") + ".logs")  # beside the new backbone
   from experiments.evaluation import adapt
   cfg = adapt.AdaptConfig(steps=f.steps, batch_size=f.batch_size, lr=f.lr, seed=f.seed, split=f.split,
                           init_encoder_from=f.init_encoder_from)
@@ -41,4 +44,5 @@ def main(argv):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

@@ -3,13 +3,17 @@
   python -m experiments.export --workdir runs/htt_cpu     # writes runs/htt_cpu/backbone
 """
 
-from absl import app, flags
+import os
+
+from absl import flags
 
 flags.DEFINE_string("workdir", None, "a pretraining workdir", required=True)
 
 
 def main(argv):
   del argv
+  from experiments.runtime import console
+  console.configure("export", os.path.join(flags.FLAGS.workdir, "logs"))
   from experiments.training import trainer
   print(trainer.export_from_workdir(flags.FLAGS.workdir))
 
@@ -17,4 +21,5 @@ def main(argv):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

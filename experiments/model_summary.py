@@ -7,15 +7,18 @@ from __future__ import annotations
 
 import json
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
-config_flags.DEFINE_config_file("config", "experiments/configs/htt_paper.py", lock_config=True)
+config_flags.DEFINE_config_file("config", "experiments/configs/htt_paper.py", "run config to summarize",
+                                lock_config=True)
 flags.DEFINE_integer("batch_size", 0, "paired samples per step (0: the config's)")
 flags.DEFINE_bool("run", True, "also compile and run one step on synthetic data")
 
 
 def main(_):
+  from experiments.runtime import console
+  console.configure("model_summary")
   from experiments.training import model_summary
 
   cfg = flags.FLAGS.config
@@ -27,4 +30,5 @@ def main(_):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

@@ -1,4 +1,4 @@
-"""Pretrain HTT.
+r"""Pretrain HTT.
 
   python -m experiments.pretrain --config experiments/configs/htt_cpu.py --workdir runs/cpu
   python -m experiments.pretrain --config experiments/configs/htt_tiny.py --workdir /tmp/t \
@@ -12,7 +12,7 @@ import os
 import sys
 import traceback
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
 config_flags.DEFINE_config_file("config", "experiments/configs/htt_cpu.py", "run config", lock_config=True)
@@ -25,9 +25,11 @@ flags.DEFINE_integer("heartbeat_timeout_s", 60, "multi-process: a lost peer ends
 
 def main(argv):
   del argv
+  f = flags.FLAGS
+  from experiments.runtime import console
+  console.configure("pretrain", os.path.join(f.workdir, "logs"))
   import jax
 
-  f = flags.FLAGS
   if f.coordinator:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=f.coordinator, num_processes=f.num_processes,
@@ -53,4 +55,5 @@ def main(argv):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

@@ -1,4 +1,4 @@
-"""Probe a backbone (or Scratch) on one downstream task and sensor.
+r"""Probe a backbone (or Scratch) on one downstream task and sensor.
 
   python -m experiments.probe --backbone runs/htt_cpu/backbone --data ~/.cache/htt_jax/hpt-sim-small-seed0 \
       --task classification --sensor gsmini --mode linear --seeds 3 --out results/probe_gsmini_cls
@@ -8,7 +8,9 @@
 Writes OUT/result.json, OUT/result.md and pictures (confusion.png or force_scatter.png).
 """
 
-from absl import app, flags
+import os
+
+from absl import flags
 
 flags.DEFINE_string("backbone", None, "exported backbone directory, or 'scratch'", required=True)
 flags.DEFINE_string("data", None, "HPT store directory", required=True)
@@ -31,6 +33,8 @@ flags.DEFINE_string("name", None, "method name in the outputs (default: backbone
 def main(argv):
   del argv
   f = flags.FLAGS
+  from experiments.runtime import console
+  console.configure("probe", os.path.join(f.out, "logs"))
   from experiments.evaluation.probe import run as probes
   from experiments.evaluation.probe.train import default_config
   cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
@@ -42,4 +46,5 @@ def main(argv):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

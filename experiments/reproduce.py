@@ -9,7 +9,9 @@ Rerunning resumes: finished backbones and probes are kept. --mae_backbone/--htt_
 backbones pretrained elsewhere instead of pretraining.
 """
 
-from absl import app, flags
+import os
+
+from absl import flags
 
 flags.DEFINE_string("data", None, "HPT store directory (e.g. the simulator's small preset)", required=True)
 flags.DEFINE_string("out", None, "output directory", required=True)
@@ -25,6 +27,8 @@ flags.DEFINE_bool("unseen", True, "evaluate the held-out sensor (zero-shot and a
 def main(argv):
   del argv
   f = flags.FLAGS
+  from experiments.runtime import console
+  console.configure("reproduce", os.path.join(f.out, "logs"))
   from experiments.evaluation.reproduce import run as reproduce
   given = {k: v for k, v in (("MAE", f.mae_backbone), ("HTT", f.htt_backbone)) if v}
   reproduce.reproduce(f.data, f.out, f.scale, sensors=tuple(f.sensors), tasks=tuple(f.tasks),
@@ -34,4 +38,5 @@ def main(argv):
 if __name__ == "__main__":
   from experiments.runtime.allocator import use_tcmalloc
   use_tcmalloc()  # where the machine has it (experiments/runtime/allocator.py)
-  app.run(main)
+  from experiments.runtime import console
+  console.run(main)

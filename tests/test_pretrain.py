@@ -1,6 +1,8 @@
 """End-to-end pretraining: exact resume after SIGKILL, sharding, export, start-up errors."""
 
 import json
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,7 +22,8 @@ RUN = (f"--config.total_steps={2 * K}", "--config.log_every=1", f"--config.check
 @pytest.fixture(scope="module")
 def reference_run(tiny_dataset, tmp_path_factory):
   workdir = tmp_path_factory.mktemp("ref")
-  pr.run(pr.tiny_args(workdir, tiny_dataset, *RUN, f"--config.figure_every={K}"))
+  proc = pr.run(pr.tiny_args(workdir, tiny_dataset, *RUN, f"--config.figure_every={K}"))
+  workdir.with_suffix(".stderr").write_text(proc.stderr)  # beside the workdir, not in it
   return workdir
 
 
@@ -42,6 +45,13 @@ def test_uninterrupted_run_writes_everything(reference_run):
   assert (reference_run / "figures" / "loss_curves.png").is_file()
   assert _reconstruction_figures(reference_run) == [f"reconstructions_{s:07d}.png" for s in (K, 2 * K)]
   assert list((reference_run / "tensorboard").iterdir())
+
+
+def test_console_shows_no_library_info_records_and_the_log_file_keeps_them(reference_run):
+  info = re.compile(r"^I\d{4} \d\d:\d\d:\d\d")  # absl's INFO record prefix
+  assert not [l for l in reference_run.with_suffix(".stderr").read_text().splitlines() if info.match(l)]
+  log = (reference_run / "logs" / "pretrain.INFO").read_text()
+  assert "checkpoint_manager.py" in log and len([l for l in log.splitlines() if info.match(l)]) > 10
 
 
 def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, tiny_dataset, tmp_path):
@@ -125,18 +135,37 @@ def test_unknown_config_key_fails_naming_it(tiny_dataset, tmp_path):
   assert proc.returncode != 0 and "not_a_key" in proc.stderr
 
 
+def _one_line_error(proc) -> str:
+  """The program's last stderr line, after checking it ended with it and no traceback."""
+  assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+  last = proc.stderr.strip().splitlines()[-1]
+  assert last.startswith("pretrain: error: "), proc.stderr[-3000:]
+  return last
+
+
 def test_data_root_that_is_not_a_store_fails_naming_it(tmp_path):
   bogus = tmp_path / "not_a_store"
   bogus.mkdir()
   proc = pr.run(pr.tiny_args(tmp_path / "w", bogus), check=False)
-  assert proc.returncode != 0
-  assert f"config.data.root='{bogus}' is not an HPT store" in proc.stderr
+  assert f"config.data.root='{bogus}' is not an HPT store" in _one_line_error(proc)
+
+
+def test_missing_config_file_fails_in_one_line(tmp_path):
+  proc = pr.run(["--config", str(tmp_path / "nope.py"), "--workdir", str(tmp_path / "w")], check=False)
+  assert str(tmp_path / "nope.py") in _one_line_error(proc)
+
+
+def test_workdir_of_another_config_fails_in_one_line(reference_run, tiny_dataset, tmp_path):
+  shutil.copytree(reference_run / "checkpoints", tmp_path / "w" / "checkpoints")
+  proc = pr.run(pr.tiny_args(tmp_path / "w", tiny_dataset, "--config.model.dim=24"), check=False)
+  line = _one_line_error(proc)
+  assert "workdir" in line and "another model shape" in line and "another workdir" in line
 
 
 def test_checkpoint_of_another_model_shape_fails_naming_it(reference_run, tiny_dataset, tmp_path):
   proc = pr.run(pr.tiny_args(tmp_path, tiny_dataset, f"--config.resume_from={reference_run}",
                              "--config.model.dim=24"), check=False)
-  assert proc.returncode != 0
+  _one_line_error(proc)
   assert "config.resume_from" in proc.stderr and "another model shape" in proc.stderr
   assert "checkpoint [3, 16] vs model [3, 8]" in proc.stderr  # names the parameters and both shapes
 

@@ -192,7 +192,8 @@ class ProbeRunner:
     from experiments.evaluation.probe import run as probes
     path = _result_path(self.out, mode, method.name, sensor, task)
     self.done += 1
-    cfg = self.scale.probe_config(mode, method.model.spec(sensor).is_optical)
+    optical = method.model is not None and method.model.spec(sensor).is_optical
+    cfg = self.scale.probe_config(mode, optical)
     result = json.loads(path.read_text()) if path.is_file() else None
     if result is not None and not made_with(result, cfg, self.seeds(mode)):
       self.log(f"  {path}: made with another probe configuration; running it again")
@@ -239,7 +240,8 @@ class TaskCache:
 
 
 def main_probes(runner: ProbeRunner, backbones: dict, data_dir, sensors, tasks, log) -> None:
-  """Scratch / MAE / HTT x linear / finetune on every sensor and task of the main store."""
+  """Scratch / MAE / HTT x linear / finetune, and the raw-signal linear baseline, on every sensor
+  and task of the main store."""
   from data_pipelines.store import hpt_store
   from experiments.evaluation.probe import run as probes
   store = hpt_store.open_dataset(data_dir)
@@ -253,6 +255,7 @@ def main_probes(runner: ProbeRunner, backbones: dict, data_dir, sensors, tasks, 
       for method in methods:
         for mode in ("linear", "finetune"):
           runner.run(method, mode, sensor, task, lambda m=method, c=cache: c.get(m.norm_stats))
+      runner.run(probes.raw_method(), "linear", sensor, task, lambda c=cache: c.get(None))
       del cache
 
 
@@ -314,6 +317,7 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
               backbone_dirs: dict | None = None, unseen: bool = True, log=print) -> dict:
   """Everything `python -m experiments.reproduce` does; returns the collected results."""
   from experiments.evaluation.reproduce import claims as reproduce_claims
+  from experiments.evaluation.reproduce import report as reproduce_report
   from experiments.evaluation.reproduce import tables as reproduce_tables
   from htt_jax.backbone import load_backbone
 
@@ -324,7 +328,7 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
   out.mkdir(parents=True, exist_ok=True)
   clock = Clock()
   n_unseen = 3 * (len(tasks) + len([t for t in tasks if t in scale.unseen_finetune_tasks]))
-  n_probe = len(sensors) * len(tasks) * len(METHODS) * 2 + (n_unseen if unseen else 0)
+  n_probe = len(sensors) * len(tasks) * (len(METHODS) * 2 + 1) + (n_unseen if unseen else 0)
   opt = scale.probe_config("finetune", True)
   log(f"reproduce --scale {scale.name}: pretrain MAE + HTT, then {n_probe} probes (finetune "
       f"{scale.finetune_seeds} seeds x {opt.steps} (optical) / {scale.finetune.steps} (taxel) steps "
@@ -350,6 +354,8 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
   files.write_text_atomic(out / "claims.md", reproduce_claims.markdown(claims))
   files.write_json_atomic(out / "results.json", {"meta": meta, "claims": claims,
                                                         "results": _slim(results)})
+  files.write_text_atomic(out / "report.md", reproduce_report.markdown(
+      out, tables, reproduce_claims.markdown(claims), runner.results, meta))
   log(tables)
   log(reproduce_claims.markdown(claims))
   log(f"reproduce finished in {clock.elapsed() / 60:.1f} min; phases {json.dumps(clock.phases)}")
