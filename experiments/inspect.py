@@ -1,4 +1,4 @@
-"""A picture and numbers for the shared latent space: PCA of pooled embeddings, cross-sensor retrieval.
+r"""A picture and numbers for the shared latent space: PCA of pooled embeddings, cross-sensor retrieval.
 
   python -m experiments.inspect --backbone runs/htt_cpu --data ~/.cache/htt_jax/hpt-sim-small-seed0 \
       --out results/inspect_htt_cpu

@@ -239,7 +239,7 @@ def test_command_line_fails_at_start_naming_the_key(tmp_path):
   does not even exist: the config is checked first)."""
   proc = pr.run(pr.tiny_args(tmp_path / "w", tmp_path / "no_data_needed", "--config.batch_size=6"),
                 devices=2, check=False)
-  assert proc.returncode != 0
-  assert ("ConfigError: config.batch_size: 3 samples per pair are not divisible by the mesh's 2 "
-          "devices") in proc.stderr
+  assert proc.returncode == 1 and "Traceback" not in proc.stderr
+  assert proc.stderr.strip().splitlines()[-1] == (
+      "pretrain: error: config.batch_size: 3 samples per pair are not divisible by the mesh's 2 devices")
   assert not (tmp_path / "w").exists()  # failed before anything was written

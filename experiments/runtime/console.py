@@ -6,14 +6,20 @@ so nothing is lost.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
+
+# The outermost directory `configure` made for its log file: a run that fails at start removes it
+# again, so a rejected command leaves nothing behind.
+_made: Path | None = None
 
 
 def configure(program: str, log_dir=None) -> Path | None:
   """Call first in an absl program's `main`. Returns the log directory (None: console only).
 
-  jax sets the root logger to INFO when it starts, so without this the console of a training run
-  is mostly Orbax's per-save records and jax's "Unable to initialize backend 'tpu'".
+  Under absl's `app.run` the root logger ends at INFO once jax is imported, so without this the
+  console of a training run is mostly Orbax's per-save records and jax's "Unable to initialize
+  backend 'tpu'".
   """
   from absl import flags, logging
 
@@ -22,7 +28,9 @@ def configure(program: str, log_dir=None) -> Path | None:
   if log_dir is None:
     logging.set_verbosity(console)
     return None
-  log_dir = Path(log_dir).expanduser()
+  global _made
+  log_dir = Path(log_dir).expanduser().absolute()
+  _made = next((p for p in reversed((log_dir, *log_dir.parents)) if not p.exists()), None)
   log_dir.mkdir(parents=True, exist_ok=True)
   logging.get_absl_handler().use_absl_log_file(program, str(log_dir))
   logging.set_verbosity(max(console, logging.INFO))  # absl: a higher level is more verbose
@@ -46,6 +54,8 @@ def run(main) -> None:
   try:
     app.run(main)
   except UsageError as e:
+    if _made is not None:
+      shutil.rmtree(_made, ignore_errors=True)
     sys.exit(f"{program}: error: {e}")
   except OSError as e:
     if "Failed loading config file" not in str(e):  # ml_collections' --config loader
