@@ -52,6 +52,7 @@ def _check_numbers(result: dict, *, predictor: bool) -> None:
         assert r["predictor_top1"] is None
 
 
+@pytest.mark.slow  # a tiny pretraining and three inspect runs through the CLI: ~2.5 min
 def test_workdir_gives_picture_and_pooled_and_predictor_numbers(workdir_result, workdir):
   import cv2
   out, stdout = workdir_result
@@ -65,6 +66,7 @@ def test_workdir_gives_picture_and_pooled_and_predictor_numbers(workdir_result, 
   assert (out / "inspect.md").read_text() in stdout
 
 
+@pytest.mark.slow  # a tiny pretraining and three inspect runs through the CLI: ~2.5 min
 def test_backbone_dir_skips_the_predictors_and_gives_the_same_pooled_numbers(workdir_result, workdir,
                                                                            tiny_dataset, tmp_path):
   result = inspect.run_inspect(workdir / "backbone", tiny_dataset, tmp_path, windows=WINDOWS, seed=0,
@@ -116,6 +118,7 @@ def test_predictor_error_of_a_query_and_candidate_is_the_steps_alignment_loss():
     assert len(np.unique(np.round(errors, 6))) > 1  # the error depends on the pair
 
 
+@pytest.mark.slow  # a tiny pretraining and three inspect runs through the CLI: ~2.5 min
 @pytest.mark.parametrize("bad", ["backbone", "data"])
 def test_a_folder_that_is_neither_ends_with_one_line_naming_it(bad, workdir, tiny_dataset, tmp_path):
   empty = tmp_path / "empty"
