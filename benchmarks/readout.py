@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.evaluation import raw_features
+from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import run as probes
 from experiments.evaluation.probe.data import TaskData, load_task
 from experiments.evaluation.probe.train import default_config, train_linear
@@ -45,7 +46,6 @@ from htt_jax.model import blocks, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
 READOUTS = ("mean", "max", "meanmax", "encoder", "prenorm")
-HEADLINE = {"classification": "accuracy", "force": "mae_3d", "slip": "macro_f1"}
 
 
 @functools.lru_cache(maxsize=8)
@@ -79,7 +79,7 @@ def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -
 
 def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds) -> dict:
   cfg = default_config("linear")
-  metric = HEADLINE[data.task.name]
+  metric = probe_metrics.HEADLINE[data.task.name][0]
   runs = [train_linear(data, feats["train"], feats["test"], cfg, seed, feats_val=feats.get("val"))
           for seed in seeds]
   values = [r["metrics"][metric] for r in runs]

@@ -116,6 +116,19 @@ def test_the_unmodified_configs_are_accepted():
   validate(_config(_base()))  # the JSON round trip that export_from_workdir makes
 
 
+def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_path):
+  import json
+
+  from experiments.training.trainer import read_workdir_config
+  saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
+  del saved["mae_tube_masking"], saved["mae_norm_pix_families"]
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  cfg = read_workdir_config(tmp_path)
+  validate(cfg, num_devices=1, process_count=1)
+  assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
+  assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
+
+
 @pytest.mark.parametrize("key", sorted(_leaves(_base())))
 def test_every_key_with_a_wrong_type_fails_naming_it(key):
   value = _leaves(_base())[key]

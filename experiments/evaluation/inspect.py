@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import io
-import json
 from pathlib import Path
 
 import jax
@@ -58,18 +57,12 @@ class Retrieval:
     return 1.0 / self.candidates
 
 
-def _workdir_config(workdir: Path):
-  import ml_collections
-  cfg = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
-  return HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs)
-
-
 def load_source(path) -> Source:
   """An exported backbone directory, or a pretraining workdir (backbone/ + predictors).
 
   Raises FileNotFoundError / ValueError naming `path` when it is neither.
   """
-  from experiments.training import checkpointing
+  from experiments.training import checkpointing, trainer
 
   path = Path(path).expanduser().resolve()
   if not path.is_dir():
@@ -83,7 +76,8 @@ def load_source(path) -> Source:
     raise FileNotFoundError(f"{path / 'backbone'}: the workdir has no exported backbone (run "
                             f"python -m experiments.export --workdir {path})")
   bb = load_backbone(path / "backbone")
-  model = _workdir_config(path)
+  cfg = trainer.read_workdir_config(path)
+  model = HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs)
   if model != bb.model:
     raise ValueError(f"{path}: config.json and backbone/backbone.json describe different models")
   one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])

@@ -274,13 +274,30 @@ def export(workdir, model, params, dataset, cfg, step) -> Path:
   return path
 
 
-def export_from_workdir(workdir) -> Path:
-  """`python -m experiments.export`: the backbone of a workdir's latest checkpoint."""
+def read_workdir_config(workdir):
+  """The config a workdir was trained with (its config.json, with JSON's lists back as tuples).
+
+  A key the workdir's config predates takes the paper config's value, which every such switch
+  keeps equal to the behaviour before it existed (e.g. `mae_tube_masking`)."""
   import ml_collections
-  workdir = Path(workdir).expanduser().resolve()
-  cfg = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
+
+  from experiments.configs import htt_paper
+
+  def merged(base: dict, saved: dict) -> dict:
+    return {**base, **{k: merged(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict)
+                       else v for k, v in saved.items()}}
+
+  saved = json.loads((Path(workdir) / "config.json").read_text())
+  cfg = ml_collections.ConfigDict(merged(htt_paper.get_config().to_dict(), saved))
   cfg.pairs = tuple(tuple(p) for p in cfg.pairs)
   cfg.mesh = tuple(tuple(a) for a in cfg.mesh)
+  return cfg
+
+
+def export_from_workdir(workdir) -> Path:
+  """`python -m experiments.export`: the backbone of a workdir's latest checkpoint."""
+  workdir = Path(workdir).expanduser().resolve()
+  cfg = read_workdir_config(workdir)
   model, tx, mesh, abstract, init_fn, step_fn = build(cfg)
   found, _ = checkpointing.restore_params(workdir, abstract.params, where=str(workdir))
   dataset = open_store(cfg, resolve_data_root(cfg))

@@ -81,9 +81,10 @@ def raw_method(name: str = "Raw") -> Method:
   from data_pipelines.store import hpt_store
   from experiments.evaluation import raw_features
 
+  stores = functools.lru_cache(maxsize=2)(hpt_store.open_dataset)  # opened once, not per fold
+
   def features(data: TaskData, fold: str) -> np.ndarray:
-    ds = hpt_store.open_dataset(data.data_dir)
-    return raw_features.stored_features(ds, data.sensor, getattr(data, fold).window_ids)
+    return raw_features.stored_features(stores(data.data_dir), data.sensor, getattr(data, fold).window_ids)
 
   return Method(name, None, None, None, "raw", fixed=True, features=features)
 
