@@ -2,7 +2,7 @@
 feature sets of the same windows; prints JSON.
 
   python -m benchmarks.readout --data DIR --backbone DIR [--sensors xela,gsmini]
-      [--tasks classification,force] [--seeds 3] [--out F.json]
+      [--tasks classification,force] [--seeds 3] [--sets backbone/mean,random/mean] [--out F.json]
 
 Feature sets, each probed with the project's validated linear probe (`train_linear`: AdamW,
 weight decay chosen on the val fold, test fold reported; a seed sets head init and batch order):
@@ -88,7 +88,16 @@ def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds) -> dict:
           "weight_decays": [r["weight_decay"] for r in runs]}
 
 
-def run(data_dir, backbone_dir, sensors, tasks, seeds, log=print) -> dict:
+def feature_set_names() -> list[str]:
+  return ["raw_stored", "raw_input", "raw_channels"] + [f"{n}/{r}" for n in ("backbone", "random") for r in READOUTS]
+
+
+def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print) -> dict:
+  """Probes every feature set of `feature_set_names()`, or only those named in `sets`."""
+  wanted = list(sets or feature_set_names())
+  unknown = sorted(set(wanted) - set(feature_set_names()))
+  if unknown:
+    raise ValueError(f"unknown feature sets {unknown}; known: {feature_set_names()}")
   bb = load_backbone(backbone_dir)
   out = {"data": str(data_dir), "backbone": str(backbone_dir), "seeds": list(seeds),
          "image_size": bb.model.config.image_size, "results": {}}
@@ -100,16 +109,24 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, log=print) -> dict:
       folds = {"train": data.train, "test": data.test, **({"val": data.val} if data.val else {})}
       spec = bb.model.spec(sensor)
       raw = probes.raw_method()
-      sets = {"raw_stored": {k: raw.features(data, k) for k in folds},
-              "raw_input": {k: raw_features.input_features(spec, f.x, bb.norm_stats[sensor])
-                            for k, f in folds.items()},
-              "raw_channels": {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}}
-      random = probes.scratch_params(probes.scratch_model(bb.model.config, spec), 0)
-      for net, params in (("backbone", bb.params), ("random", random)):
+      feats = {}
+      if "raw_stored" in wanted:
+        feats["raw_stored"] = {k: raw.features(data, k) for k in folds}
+      if "raw_input" in wanted:
+        feats["raw_input"] = {k: raw_features.input_features(spec, f.x, bb.norm_stats[sensor])
+                              for k, f in folds.items()}
+      if "raw_channels" in wanted:
+        feats["raw_channels"] = {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}
+      for net in ("backbone", "random"):
+        if not any(name.startswith(net + "/") for name in wanted):
+          continue
+        params = (bb.params if net == "backbone" else
+                  probes.scratch_params(probes.scratch_model(bb.model.config, spec), 0))
         per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
         for r in READOUTS:
-          sets[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}
-      res = {name: probe_features(data, feats, seeds) for name, feats in sets.items()}
+          if f"{net}/{r}" in wanted:
+            feats[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}
+      res = {name: probe_features(data, feats[name], seeds) for name in wanted}
       out["results"][f"{task}/{sensor}"] = res
       log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
           f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))
@@ -134,6 +151,7 @@ def main(argv=None) -> int:
   ap.add_argument("--sensors", default="xela,tac02,dtact9,gsmini", help="comma-separated sensors to probe")
   ap.add_argument("--tasks", default="classification,force", help="comma-separated downstream tasks")
   ap.add_argument("--seeds", type=int, default=3, help="probe seeds 0..N-1 per feature set (mean ± std)")
+  ap.add_argument("--sets", default="", help="comma-separated feature sets to probe (default: all of them)")
   ap.add_argument("--out", default=None, help="also write the JSON here")
   ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
   args = ap.parse_args(argv)
@@ -141,7 +159,8 @@ def main(argv=None) -> int:
     print(markdown(json.loads(open(args.markdown).read())))
     return 0
   res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
-            list(range(args.seeds)), log=lambda s: print(s, file=sys.stderr, flush=True))
+            list(range(args.seeds)), sets=[s for s in args.sets.split(",") if s],
+            log=lambda s: print(s, file=sys.stderr, flush=True))
   print(json.dumps(res, indent=1))
   if args.out:
     write_json_atomic(args.out, res)

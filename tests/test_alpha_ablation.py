@@ -1,0 +1,35 @@
+"""benchmarks.alpha_ablation's bookkeeping and benchmarks.readout's feature-set selection (the
+pretraining and probing they drive are tested in test_pretrain / test_probe)."""
+
+import pytest
+
+from benchmarks import alpha_ablation, readout
+
+
+def test_overrides_parse_as_literals_or_strings():
+  assert alpha_ablation.parse_set(["mae_norm_pix_families=()", "optim.peak_lr=1e-3", "data.preset=small"]) == [
+      ("mae_norm_pix_families", ()), ("optim.peak_lr", 1e-3), ("data.preset", "small")]
+  with pytest.raises(ValueError, match="KEY=VALUE"):
+    alpha_ablation.parse_set(["mae_tube_masking"])
+
+
+def _cell(mean):
+  return {"mean": mean, "std": 0.0}
+
+
+def test_summary_is_mean_and_std_over_pretraining_seeds_and_the_table_shows_them():
+  runs = {"0": {"0": {"linear": {"classification/xela": _cell(10.0)}},
+                "1": {"linear": {"classification/xela": _cell(14.0)}}},
+          "0.1": {"0": {"linear": {"classification/xela": _cell(12.0)}}}}
+  summary = alpha_ablation.summarise(runs, "linear")
+  assert summary["0"]["classification/xela"] == pytest.approx((12.0, 2.8284271))
+  assert summary["0.1"]["classification/xela"] == (12.0, 0.0)
+  res = {"config": "c.py", "data": "d", "seeds": [0, 1], "random": {"classification/xela": _cell(9.0)},
+         "summary": {"linear": summary}}
+  text = alpha_ablation.table(res)
+  assert "| random init | 9 |" in text and "| 0 | 12 ± 2.8 |" in text and "| 0.1 | 12 ± 0 |" in text
+
+
+def test_readout_rejects_an_unknown_feature_set_naming_it():
+  with pytest.raises(ValueError, match="backbone/avg"):
+    readout.run("/nonexistent", "/nonexistent", ["xela"], ["classification"], [0], sets=["backbone/avg"])
