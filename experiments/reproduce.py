@@ -22,6 +22,8 @@ flags.DEFINE_list("tasks", ["classification", "force", "slip"], "tasks to probe"
 flags.DEFINE_string("mae_backbone", None, "use this MAE backbone instead of pretraining one")
 flags.DEFINE_string("htt_backbone", None, "use this HTT backbone instead of pretraining one")
 flags.DEFINE_bool("unseen", True, "evaluate the held-out sensor (zero-shot and adaptation)")
+flags.DEFINE_list("policy_tasks", [], "closed-loop tasks for the Q4 policy table (experiments.policy), e.g. "
+                  "lift,align; default none")
 
 
 def main(argv):
@@ -32,7 +34,7 @@ def main(argv):
   from experiments.evaluation.reproduce import run as reproduce
   given = {k: v for k, v in (("MAE", f.mae_backbone), ("HTT", f.htt_backbone)) if v}
   reproduce.reproduce(f.data, f.out, f.scale, sensors=tuple(f.sensors), tasks=tuple(f.tasks),
-                      backbone_dirs=given, unseen=f.unseen)
+                      backbone_dirs=given, unseen=f.unseen, policy_tasks=tuple(f.policy_tasks))
 
 
 if __name__ == "__main__":

@@ -51,6 +51,8 @@ def run(main) -> None:
   from absl import app
 
   program = Path(sys.argv[0]).stem  # python -m experiments.pretrain: .../experiments/pretrain.py
+  if program == "__main__":  # python -m experiments.policy: .../experiments/policy/__main__.py
+    program = Path(sys.argv[0]).parent.name
   try:
     app.run(main)
   except UsageError as e:

@@ -314,8 +314,12 @@ def unseen_sensor(runner: ProbeRunner, scale: Scale, backbones: dict, data_dir, 
 
 
 def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, tasks=TASKS,
-              backbone_dirs: dict | None = None, unseen: bool = True, log=print) -> dict:
-  """Everything `python -m experiments.reproduce` does; returns the collected results."""
+              backbone_dirs: dict | None = None, unseen: bool = True, policy_tasks=(), log=print) -> dict:
+  """Everything `python -m experiments.reproduce` does; returns the collected results.
+
+  policy_tasks: closed-loop tasks (`data_pipelines.envs.TASKS`) for the Q4 table, from the HTT
+  backbone (`experiments.policy.run.q4_table`, into OUT/policy/<task>/); none by default.
+  """
   from experiments.evaluation.reproduce import claims as reproduce_claims
   from experiments.evaluation.reproduce import report as reproduce_report
   from experiments.evaluation.reproduce import tables as reproduce_tables
@@ -349,6 +353,15 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
           "tasks": list(tasks), "unseen": unseen_info, "wall_seconds": round(clock.elapsed(), 1),
           "cpu_seconds": round(_cpu_seconds(), 1), "phases": clock.phases}
   tables = reproduce_tables.all_tables(runner.results, sensors, meta)
+  if policy_tasks:
+    from experiments.policy import run as policy_run
+    t = time.perf_counter()
+    policy, q4 = policy_run.q4_table(paths["HTT"], out / "policy", tuple(policy_tasks), scale=scale.name, log=log)
+    clock.phase("policies (Q4)", time.perf_counter() - t)
+    meta["policy"] = {task: {"claim": r["claim"], "success_rate": {c: v["summary"]["success_rate"]
+                                                                   for c, v in r["results"].items()}}
+                      for task, r in policy.items()}
+    tables = tables.rstrip("\n") + "\n\n" + q4
   claims = reproduce_claims.check_all(runner.results, sensors, meta)
   files.write_text_atomic(out / "tables.md", tables)
   files.write_text_atomic(out / "claims.md", reproduce_claims.markdown(claims))
