@@ -204,6 +204,25 @@ def benchmark(cfg, *, steps=12, warmup=3, phases=("align", "mae"), peak_sizes=(5
   return res
 
 
+def run_subprocess(args, *, env=None, cpus=None, timeout_s=None) -> dict:
+  """`python -m benchmarks.step ARGS` in its own process (pinned to `cpus` if given, with `env`
+  if given): its JSON result. For comparisons where runs must not warm or share a process."""
+  import subprocess
+  import tempfile
+
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  with tempfile.TemporaryDirectory(prefix="htt-step-") as tmp:
+    out = os.path.join(tmp, "step.json")
+    cmd = [sys.executable, "-m", "benchmarks.step", *args, "--out", out]
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=timeout_s,
+                          preexec_fn=pin)
+    if proc.returncode:
+      raise RuntimeError(f"{' '.join(cmd)} failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
+    with open(out) as f:
+      return json.load(f)
+
+
 def _summary_lines(res: dict) -> list[str]:
   lines = [f"compile {res['compile_s']:.1f} s | batch {res['batch_size']} | {res['dtype_mm']} | "
            f"peak {res.get('peak_gflops') or float('nan'):.1f} GFLOP/s | load "

@@ -17,6 +17,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
 import os, signal, sys
+from experiments.runtime import xla_options
+xla_options.use_defaults()  # as the entry point does: the same XLA options, the same numbers
 from experiments.training import checkpointing
 k = int(os.environ["HTT_TEST_KILL_AFTER_CHECKPOINT"])
 _save = checkpointing.Checkpointer.save

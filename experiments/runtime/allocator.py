@@ -16,6 +16,8 @@ import ctypes.util
 import os
 import sys
 
+from experiments.runtime import xla_options
+
 ENV = "HTT_ALLOCATOR"
 CHOICES = ("tcmalloc", "system")
 # tcmalloc's own names, the full library first (both keep freed memory for reuse).
@@ -53,7 +55,10 @@ def find_tcmalloc() -> str | None:
 def use_tcmalloc() -> None:
   """Re-executes this program with tcmalloc preloaded, unless it runs with it already,
   `HTT_ALLOCATOR=system` asks for glibc's malloc, or the machine has no tcmalloc. Call it first
-  in a program's `__main__` block, before threads start; it returns only when it does nothing."""
+  in a program's `__main__` block, before threads start; it returns only when it does nothing.
+  First it sets the default XLA:CPU options (`xla_options.use_defaults`: the entry points' one
+  call prepares the process for both)."""
+  xla_options.use_defaults()
   try:
     wanted = choice()
   except ValueError as e:

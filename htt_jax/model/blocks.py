@@ -7,6 +7,10 @@ Parameters keep the layout of separate `nn.DenseGeneral` query / key / value pro
 ({'query': {'kernel': [D, H, K], 'bias': [H, K]}, ...}), but projections that read the same
 input run as one matmul: q, k, v of self-attention, k, v of cross-attention (fewer, larger
 matmuls; measured in BUILD_NOTES.md).
+
+query_start: `Block(...)(x, query_start=s)` returns only rows s: of the sequence (keys and values
+still come from every row): a decoder's or predictor's last block computes only the rows its head
+reads, without changing any value the step reads.
 """
 
 from __future__ import annotations
@@ -99,7 +103,10 @@ class Mlp(nn.Module):
 
 
 class Block(nn.Module):
-  """ViT block: x + Attn(LN(x)); x + MLP(LN(x))."""
+  """ViT block: x + Attn(LN(x)); x + MLP(LN(x)).
+
+  __call__(x_BxLxD) -> [B, L, D]; (x_BxLxD, query_start=s) -> rows s: only, [B, L - s, D].
+  """
 
   dim: int
   num_heads: int
@@ -107,9 +114,13 @@ class Block(nn.Module):
   dtype_mm: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x_BxLxD):
+  def __call__(self, x_BxLxD, query_start: int = 0):
     y = layer_norm("norm1")(x_BxLxD)
-    x_BxLxD = x_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="attn")(y)
+    attn = Attention(self.dim, self.num_heads, self.dtype_mm, name="attn")
+    if query_start:  # rows query_start: only; their keys and values still come from every row
+      x_BxLxD = x_BxLxD[:, query_start:] + attn(y[:, query_start:], y)
+    else:
+      x_BxLxD = x_BxLxD + attn(y)
     y = layer_norm("norm2")(x_BxLxD)
     return x_BxLxD + Mlp(self.dim, self.mlp_ratio, self.dtype_mm, name="mlp")(y)
 
@@ -124,9 +135,14 @@ class CrossBlock(nn.Module):
   dtype_mm: Dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, q_BxLxD, source_BxSxD):
+  def __call__(self, q_BxLxD, source_BxSxD, query_start: int = 0):
+    """-> [B, L - query_start, D]: the queries' rows query_start: (all of them by default)."""
     y = layer_norm("norm1")(q_BxLxD)
-    q_BxLxD = q_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="self_attn")(y)
+    self_attn = Attention(self.dim, self.num_heads, self.dtype_mm, name="self_attn")
+    if query_start:  # rows query_start: only; their keys and values still come from every row
+      q_BxLxD = q_BxLxD[:, query_start:] + self_attn(y[:, query_start:], y)
+    else:
+      q_BxLxD = q_BxLxD + self_attn(y)
     y = layer_norm("norm2")(q_BxLxD)
     s = layer_norm("norm_source")(source_BxSxD)
     q_BxLxD = q_BxLxD + Attention(self.dim, self.num_heads, self.dtype_mm, name="cross_attn")(y, s)

@@ -36,6 +36,11 @@ class Decoder(nn.Module):
     x = jnp.concatenate([x, jnp.broadcast_to(mask_token, (b, m, self.dim)).astype(x.dtype)], axis=1)
     x = x + pos_NxD[jnp.concatenate([keep_ids_BxK, mask_ids_BxM], axis=1)]
     for i in range(self.depth):
-      x = blocks.Block(self.dim, self.num_heads, self.mlp_ratio, self.dtype_mm, name=f"block{i}")(x)
-    x = blocks.layer_norm("norm")(x[:, k:])
+      # The last block computes only the masked rows, the only ones the head and loss read.
+      last = i == self.depth - 1
+      x = blocks.Block(self.dim, self.num_heads, self.mlp_ratio, self.dtype_mm, name=f"block{i}")(
+          x, query_start=k if last else 0)
+    if not self.depth:
+      x = x[:, k:]
+    x = blocks.layer_norm("norm")(x)
     return blocks.dense(self.spec.patch_dim(), self.dtype_mm, "head")(x)

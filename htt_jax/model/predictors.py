@@ -38,7 +38,11 @@ class Predictor(nn.Module):
     q = jnp.concatenate([q, jnp.broadcast_to(mask_token, (b, m, self.dim)).astype(q.dtype)], axis=1)
     q = q + pos_NxD[jnp.concatenate([keep_ids_BxK, mask_ids_BxM], axis=1)]
     for i in range(self.depth):
+      # The last block computes only the masked queries, the only ones the head and loss read.
+      last = i == self.depth - 1
       q = blocks.CrossBlock(self.dim, self.num_heads, self.mlp_ratio, self.dtype_mm,
-                            name=f"block{i}")(q, source)
-    q = blocks.layer_norm("norm")(q[:, k:])
+                            name=f"block{i}")(q, source, query_start=k if last else 0)
+    if not self.depth:
+      q = q[:, k:]
+    q = blocks.layer_norm("norm")(q)
     return blocks.dense(self.dim, self.dtype_mm, "head")(q)

@@ -20,14 +20,26 @@ from htt_jax.model import tokenizers
 from htt_jax.model.htt import HTT
 
 
-def block_flops(tokens: int, dim: int, mlp_ratio: float, context: int | None = None) -> float:
+def block_flops(tokens: int, dim: int, mlp_ratio: float, context: int | None = None,
+                queries: int | None = None) -> float:
   """Forward FLOPs of a self-attention block, or of the predictor's decoder block if `context`
-  (number of source tokens) is given."""
+  (number of source tokens) is given; `queries`: only that many rows are computed (a last block's
+  `query_start`), keys and values still from all `tokens`."""
   hidden = int(dim * mlp_ratio)
-  f = 8 * tokens * dim * dim + 4 * tokens * tokens * dim  # qkv + out projections, QK^T and AV
+  q = tokens if queries is None else queries
+  f = 4 * q * dim * dim + 4 * tokens * dim * dim + 4 * q * tokens * dim  # q + out, k + v, QK^T and AV
   if context is not None:
-    f += 4 * tokens * dim * dim + 4 * context * dim * dim + 4 * tokens * context * dim
-  return f + 4 * tokens * dim * hidden
+    f += 4 * q * dim * dim + 4 * context * dim * dim + 4 * q * context * dim
+  return f + 4 * q * dim * hidden
+
+
+def _stack_flops(depth: int, tokens: int, out_rows: int, dim: int, mlp_ratio: float,
+                 context: int | None = None) -> float:
+  """A decoder's or predictor's blocks: the last computes only the `out_rows` its head reads."""
+  if depth == 0:
+    return 0.0
+  return ((depth - 1) * block_flops(tokens, dim, mlp_ratio, context)
+          + block_flops(tokens, dim, mlp_ratio, context, queries=out_rows))
 
 
 def step_flops(model: HTT, batch_size: int, *, with_align: bool = True) -> dict[str, float]:
@@ -53,7 +65,7 @@ def step_flops(model: HTT, batch_size: int, *, with_align: bool = True) -> dict[
       spec, n = model.spec(s), model.num_tokens(s)
       m = tokenizers.num_masked(n, spec.mae_mask_ratio)
       k = n - m
-      decoder = 2 * k * d * d + c.decoder_depth * block_flops(n, d, r) + 2 * m * d * spec.patch_dim()
+      decoder = 2 * k * d * d + _stack_flops(c.decoder_depth, n, m, d, r) + 2 * m * d * spec.patch_dim()
       fwd_grad += per_pair * (encoder(s, k) - patch_embed(s, k) + trunk(k) + decoder)
       fwd_weight_grad += per_pair * patch_embed(s, k)
       if with_align:
@@ -65,7 +77,7 @@ def step_flops(model: HTT, batch_size: int, *, with_align: bool = True) -> dict[
         m = tokenizers.num_masked(n_t, model.spec(tgt).target_mask_ratio)
         k = n_t - m
         fwd_only += per_pair * encoder(tgt, k)
-        predictor = (2 * n_s * d * d + 2 * k * d * d + c.predictor_depth * block_flops(n_t, d, r, context=n_s)
+        predictor = (2 * n_s * d * d + 2 * k * d * d + _stack_flops(c.predictor_depth, n_t, m, d, r, context=n_s)
                      + 2 * m * d * d)
         fwd_grad += per_pair * (trunk(k) + predictor)
   forward = fwd_grad + fwd_only + fwd_weight_grad
