@@ -272,3 +272,49 @@ def test_demos_record_save_load_roundtrip_and_corrupt_file(tmp_path):
   truncated.write_bytes(path.read_bytes()[:1000])
   with pytest.raises(demos.DemoFileError, match="truncated.npz"):
     envs.load_demos(truncated)
+
+
+_KILLED_CHILD = """
+import hashlib, sys, time
+import numpy as np
+from data_pipelines import envs
+env = envs.make("align", 1, render=False)
+obs = env.reset(np.array([int(sys.argv[1])]))
+with open(sys.argv[2], "w") as log:
+  for step in range(env.spec.max_steps):
+    obs, done, info = env.step(env.expert_actions())
+    log.write(hashlib.sha256(obs["qpos"].tobytes() + obs["wrench"].tobytes()).hexdigest() + "\\n")
+    log.flush()
+    if step >= 5:
+      time.sleep(0.5)  # the parent kills the process here, mid-episode
+"""
+
+
+def test_an_episode_cut_by_a_kill_reruns_identically_from_its_seed(tmp_path):
+  """A process stepping an episode is SIGKILLed mid-episode; the episode rerun from its seed
+  gives the same observations at every step the killed process reached."""
+  import hashlib
+  import os
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  log = tmp_path / "steps.txt"
+  child = subprocess.Popen([sys.executable, "-c", _KILLED_CHILD, "23", str(log)], cwd=os.getcwd())
+  deadline = time.time() + 120
+  while time.time() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 7):
+    assert child.poll() is None, "the child ended before it was killed"
+    time.sleep(0.1)
+  child.send_signal(signal.SIGKILL)
+  child.wait()
+  assert child.returncode == -signal.SIGKILL
+  seen = log.read_text().splitlines()
+  assert 7 <= len(seen) < envs.make("align", 1, render=False).spec.max_steps
+  env = envs.make("align", 1, render=False)
+  env.reset(np.array([23]))
+  again = []
+  for _ in seen:
+    obs, _, _ = env.step(env.expert_actions())
+    again.append(hashlib.sha256(obs["qpos"].tobytes() + obs["wrench"].tobytes()).hexdigest())
+  assert again == seen
