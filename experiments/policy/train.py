@@ -34,7 +34,7 @@ class TrainConfig:
     log_every: steps between fetched losses.
   """
 
-  steps: int = 2000
+  steps: int = 1000
   batch_size: int = 64
   lr: float = 3e-4
   warmup_steps: int = 100
