@@ -62,16 +62,15 @@ def pretrain(config_path: str, data_dir, workdir: Path, alpha: float, seed: int,
   return path
 
 
-def finetune(backbone_dir: Path, data_dir, sensor: str, task: str, steps: int) -> dict:
-  """LP-FT finetuning of `steps` (2 seeds), the reproduction's CPU protocol but with `steps`."""
+def finetune(bb, backbone_dir: Path, data_dir, sensor: str, task: str, steps: int) -> tuple[float, float]:
+  """LP-FT finetuning of the loaded backbone `bb` for `steps` (2 seeds), the reproduction's CPU
+  protocol but with `steps`: (mean, std) of the headline metric."""
   import dataclasses
 
   from experiments.evaluation.probe import run as probes
   from experiments.evaluation.probe.data import load_task
   from experiments.evaluation.reproduce.run import SCALES
-  from htt_jax.backbone import load_backbone
 
-  bb = load_backbone(backbone_dir)
   scale = SCALES["cpu"]
   cfg = dataclasses.replace(scale.probe_config("finetune", bb.model.spec(sensor).is_optical), steps=steps)
   data = load_task(data_dir, task, sensor, image_size=bb.model.config.image_size, norm_stats=bb.norm_stats[sensor])
@@ -157,8 +156,11 @@ def run(args, log) -> dict:
           r = readout.run(args.data, bb, args.sensors, args.tasks, [0, 1, 2], sets=["random/mean"], log=log)
           res["random"] = {k: v["random/mean"] for k, v in r["results"].items()}
       if args.finetune_steps and rec.get("finetune_steps") != args.finetune_steps:
+        from htt_jax.backbone import load_backbone
+        loaded = load_backbone(bb)
         rec["finetune"] = {f"{task}/{sensor}": dict(zip(("mean", "std"), finetune(
-            bb, args.data, sensor, task, args.finetune_steps))) for task in args.tasks for sensor in args.sensors}
+            loaded, bb, args.data, sensor, task, args.finetune_steps)))
+            for task in args.tasks for sensor in args.sensors}
         rec["finetune_steps"] = args.finetune_steps
       write_json_atomic(results_path, res)
   res["summary"] = {"linear": summarise(runs, "linear")}
