@@ -25,6 +25,9 @@ flags.DEFINE_integer("batch_size", None, "windows per step (default: 256 linear,
 flags.DEFINE_float("lr", None, "peak learning rate (default: 3e-3 linear, 2e-4 finetune)")
 flags.DEFINE_enum("class_balance", "none", ["none", "weights", "sampling"],
                   "imbalanced classes (slip): inverse-frequency loss weights or balanced sampling")
+flags.DEFINE_enum("augment", "none", ["none", "dihedral"],
+                  "finetune: 'dihedral' shows each optical classification/slip training window "
+                  "under a random flip or quarter turn (force and taxel windows are left as they are)")
 flags.DEFINE_string("scratch_config", "experiments/configs/htt_cpu.py",
                     "architecture of --backbone scratch (a config file's `model` section)")
 flags.DEFINE_string("name", None, "method name in the outputs (default: backbone dir name / Scratch)")
@@ -38,7 +41,7 @@ def main(argv):
   from experiments.evaluation.probe import run as probes
   from experiments.evaluation.probe.train import default_config
   cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
-                       class_balance=f.class_balance)
+                       class_balance=f.class_balance, augment=f.augment)
   probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
                    cfg=cfg, scratch_config=f.scratch_config, method_name=f.name)
 

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -148,3 +149,45 @@ def test_linear_probe_without_a_validation_fold_uses_the_configured_weight_decay
   alone = train_linear(data, ftr, fte, dataclasses.replace(cfg, weight_decay_grid=()), seed=0)
   assert run["weight_decay"] == 1.0 and "val_metric" not in run
   np.testing.assert_array_equal(run["y_pred"], alone["y_pred"])
+
+
+def _symmetries(v):
+  """The 8 images of a window [T, H, W, C] under the square's symmetries."""
+  turns = [np.rot90(v, k, axes=(1, 2)) for k in range(4)]
+  return turns + [t[:, :, ::-1] for t in turns]
+
+
+def test_dihedral_shows_each_window_under_one_of_the_eight_symmetries():
+  from experiments.evaluation.probe.train import dihedral
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(64, 2, 4, 4, 3)).astype(np.float32)
+  out = dihedral(x, np.random.default_rng(1))
+  seen = set()
+  for a, b in zip(x, out):
+    match = [k for k, s in enumerate(_symmetries(a)) if np.array_equal(s, b)]
+    assert len(match) == 1  # the 8 are distinct for a random window
+    seen.add(match[0])
+  assert seen == set(range(8))
+
+
+def test_augment_transforms_optical_label_invariant_windows_only(tiny_dataset):
+  from experiments.evaluation.probe.data import load_task
+  from experiments.evaluation.probe.train import augments
+  aug = dataclasses.replace(FINETUNE, steps=4, augment="dihedral")
+  plain = dataclasses.replace(aug, augment="none")
+  for task, optical, expect in [("classification", True, True), ("slip", True, True),
+                                ("force", True, False), ("classification", False, False)]:
+    assert augments(Task(task, 3), optical, aug) is expect
+  assert not augments(Task("classification", 20), True, plain)
+  with pytest.raises(ValueError, match="augment"):
+    ProbeConfig(augment="mixup")
+  store = hpt_store.open_dataset(tiny_dataset)
+  model_cfg = ModelConfig.from_config(htt_tiny.get_config().model)
+  for sensor, changes in (("gsmini", True), ("xela", False)):
+    data = load_task(tiny_dataset, "classification", sensor, image_size=model_cfg.image_size)
+    method = probes.scratch_method(model_cfg, store.sensor_specs[sensor])
+    a = finetune(method.model, method.params_for_seed(0), data, aug, seed=0)
+    b = finetune(method.model, method.params_for_seed(0), data, plain, seed=0)
+    assert a["augmented"] is changes and not b["augmented"]
+    same = all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])))
+    assert same is not changes

@@ -161,3 +161,23 @@ def test_parse_torch_output_takes_the_last_json_line():
   assert versus.parse_torch_output(out) == {"samples_per_s": 3.0}
   with pytest.raises(RuntimeError, match="no JSON"):
     versus.parse_torch_output("no record\n")
+
+
+def test_torch_profile_sorts_ops_into_step_profiles_categories():
+  from benchmarks import torch_profile as tp
+  cases = {"aten::mm": "matmul", "aten::addmm": "matmul",
+           "aten::_scaled_dot_product_flash_attention_for_cpu_backward": "attention",
+           "aten::copy_": "layout", "aten::gather": "gather/scatter", "aten::sort": "sort",
+           "aten::sum": "reduce", "aten::gelu_backward": "elementwise", "MmBackward0": "other"}
+  for op, cat in cases.items():
+    assert tp.category(op, in_optimizer=False) == cat, op
+  assert tp.category("aten::mm", in_optimizer=True) == "optimizer"
+
+
+def test_torch_profile_without_torch_says_so(capsys):
+  import importlib.util
+  if importlib.util.find_spec("torch") is not None:
+    pytest.skip("this interpreter has torch")
+  from benchmarks import torch_profile as tp
+  assert tp.main(["--", "--batch=2"]) == 2
+  assert "no torch" in capsys.readouterr().err

@@ -127,17 +127,19 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
       run = finetune(method.model, params, data, cfg, seed, log=None, head_params=head)
     m = run["metrics"]
     preds.append(run["y_pred"])
-    chosen = {"weight_decay": run["weight_decay"]} if cfg.mode == "linear" else {}
+    chosen = ({"weight_decay": run["weight_decay"]} if cfg.mode == "linear"
+              else {"augmented": run["augmented"]})
     per_seed.append({"seed": seed, **m, **chosen, "train_loss_first": run["train_loss_first"],
                      "train_loss_last": run["train_loss_last"], "seconds": round(run["seconds"], 2)})
     headline = probe_metrics.HEADLINE[task.name][0]
     if log:
       how = "by val" if "val_metric" in run else "fixed"
-      wd = f", weight decay {run['weight_decay']:g} {how}" if chosen else ""
+      wd = (f", weight decay {run['weight_decay']:g} {how}" if cfg.mode == "linear"
+            else ", augmented" if run["augmented"] else "")
       log(f"  {method.name:>10s} {cfg.mode:8s} {sensor:8s} {task.name:14s} seed {seed}: "
           f"{headline} {m[headline]:.3f}  (loss {run['train_loss_first']:.3f} -> "
           f"{run['train_loss_last']:.3f}{wd}, {run['seconds']:.1f} s)")
-  summary = probe_metrics.summarize([{k: v for k, v in r.items() if k not in ("seconds", "weight_decay")}
+  summary = probe_metrics.summarize([{k: v for k, v in r.items() if k not in ("seconds", "weight_decay", "augmented")}
                                      for r in per_seed])
   result = {
       "method": method.name, "backbone": method.source, "task": task.name, "sensor": sensor,

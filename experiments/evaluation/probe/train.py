@@ -31,6 +31,7 @@ from htt_jax.model.htt import HTT, embed
 from htt_jax.pretraining.optimizer import decay_mask
 
 BALANCE = ("none", "weights", "sampling")
+AUGMENTS = ("none", "dihedral")
 # The weight decays a linear probe selects from on the validation fold (AdamW's decoupled decay,
 # scaled by the learning rate: at lr 3e-3 over 1,000 steps, 10 shrinks an unused weight ~1e-6-fold,
 # 1e-4 not at all).
@@ -59,6 +60,11 @@ class ProbeConfig:
       Kumar et al. 2022: a linear head initialised with the linear probe of the same seed, so
       finetuning starts from the probe's solution; useful when few finetuning steps are
       affordable).
+    augment: finetune only: "none", or "dihedral": each optical training window of a
+      label-invariant task (classification, slip) is seen under one of the 8 symmetries of the
+      square gel image (flips and quarter turns), drawn per window and step. Force labels carry
+      the shear's direction and taxel channels a grid layout, so force and taxel windows are
+      never transformed (the result's `augmented` says whether it applied).
   """
 
   mode: str = "finetune"
@@ -72,12 +78,15 @@ class ProbeConfig:
   class_balance: str = "none"
   eval_batch: int = 64
   head: str = "mlp"
+  augment: str = "none"
 
   def __post_init__(self):
     if self.mode not in ("linear", "finetune"):
       raise ValueError(f"probe mode must be 'linear' or 'finetune', got {self.mode!r}")
     if self.class_balance not in BALANCE:
       raise ValueError(f"class_balance must be one of {BALANCE}, got {self.class_balance!r}")
+    if self.augment not in AUGMENTS:
+      raise ValueError(f"probe augment must be one of {AUGMENTS}, got {self.augment!r}")
     if self.head not in ("mlp", "lp"):
       raise ValueError(f"probe head must be 'mlp' or 'lp', got {self.head!r}")
     if any(not wd >= 0 for wd in self.weight_decay_grid):
@@ -113,6 +122,21 @@ def class_weights(task: Task, y: np.ndarray, balance: str) -> np.ndarray:
   counts = np.bincount(y, minlength=k).astype(np.float64)
   w = np.where(counts > 0, counts.sum() / (k * np.maximum(counts, 1)), 0.0)
   return w.astype(np.float32)
+
+
+def dihedral(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+  """Optical windows [B, T, H, W, C] (H == W), each under a random one of the square's 8
+  symmetries: k quarter turns of (H, W), then a flip of W for the upper four."""
+  out = np.empty_like(x)
+  for i, k in enumerate(rng.integers(8, size=len(x))):
+    v = np.rot90(x[i], k % 4, axes=(1, 2))
+    out[i] = v[:, :, ::-1] if k >= 4 else v
+  return out
+
+
+def augments(task: Task, optical: bool, cfg: ProbeConfig) -> bool:
+  """Whether `cfg.augment` transforms this task's windows (see ProbeConfig.augment)."""
+  return cfg.augment == "dihedral" and optical and task.name in ("classification", "slip")
 
 
 def batch_indices(task: Task, y: np.ndarray, cfg: ProbeConfig, seed: int) -> np.ndarray:
@@ -276,12 +300,17 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
                             jnp.zeros((1, model.config.dim), jnp.float32))["params"]
   # Copies: the step donates its inputs, and the caller's backbone must stay as it was.
   params = jax.tree.map(jnp.array, {**sensor_params(backbone_params, sensor), "head": head_params})
-  step, tx = _finetune_step_fn(single_sensor_model(model, sensor), sensor, task, cfg)
+  # The step does not depend on the augmentation: one compile serves both.
+  step, tx = _finetune_step_fn(single_sensor_model(model, sensor), sensor, task,
+                               dataclasses.replace(cfg, augment="none"))
   opt_state = tx.init(params)
+  augmented = augments(task, model.spec(sensor).is_optical, cfg)
+  rng = np.random.default_rng([seed, 29])
   losses = []
   for k in range(cfg.steps):
     ids = idx[k]
-    params, opt_state, loss = step(params, opt_state, data.train.x[ids], targets.y_train[ids], weights)
+    x = dihedral(data.train.x[ids], rng) if augmented else data.train.x[ids]
+    params, opt_state, loss = step(params, opt_state, x, targets.y_train[ids], weights)
     losses.append(loss)
     if log is not None and (k + 1) % max(cfg.steps // 4, 1) == 0:
       log(f"    step {k + 1}/{cfg.steps} loss {float(loss):.4f}")
@@ -295,4 +324,4 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
   return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred,
           "train_loss_first": float(losses[: max(1, len(losses) // 20)].mean()),
           "train_loss_last": float(losses[-max(1, len(losses) // 20):].mean()),
-          "seconds": time.perf_counter() - t0, "params": params}
+          "seconds": time.perf_counter() - t0, "augmented": augmented, "params": params}
