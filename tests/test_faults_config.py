@@ -73,6 +73,8 @@ IMPOSSIBLE = {
     "align_weight_max": [-0.1, math.inf, math.nan],
     "align_hold_steps": [-1],
     "align_ramp_steps": [-5],
+    "mae_mask_ratio.optical": [1.0, -0.1, math.nan],  # 0 is "the registry's"
+    "mae_mask_ratio.taxel": [1.5],
     "model.dim": [0, 1, 45],  # 45: divisible by the 3 heads but odd (sin-cos positions need even)
     "model.num_heads": [0, 5],
     "model.image_size": [0, 30],  # 30 is not a multiple of the 16-pixel patches
@@ -121,11 +123,12 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
 
   from experiments.training.trainer import read_workdir_config
   saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
-  del saved["mae_tube_masking"], saved["mae_norm_pix_families"]
+  del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   cfg = read_workdir_config(tmp_path)
   validate(cfg, num_devices=1, process_count=1)
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
+  assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0}
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 
 

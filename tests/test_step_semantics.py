@@ -186,3 +186,26 @@ def test_mae_loss_halves_in_200_steps_on_a_fixed_batch(setup, tiny_step):
     assert all(np.isfinite(float(v)) for v in metrics.values())
     maes.append(float(metrics["mae"]))
   assert np.mean(maes[-10:]) <= 0.5 * np.mean(maes[:5]), (maes[:5], maes[-10:])
+
+
+def test_mae_mask_ratio_switch_sets_how_many_tokens_a_family_masks():
+  from experiments.training.model_summary import build_model
+  cfg = htt_tiny.get_config()
+  default = build_model(cfg)
+  cfg.mae_mask_ratio.optical = 0.5
+  model = build_model(cfg)
+  for sensor in ("gsmini", "xela"):
+    n = model.num_tokens(sensor)
+    keep, mask = (np.asarray(a) for a in ts.mae_masks(model, sensor, jax.random.key(5), 4))
+    _, mask_default = (np.asarray(a) for a in ts.mae_masks(default, sensor, jax.random.key(5), 4))
+    if model.spec(sensor).is_optical:
+      assert mask.shape[1] == round(0.5 * n) != mask_default.shape[1]
+    else:  # the other family keeps its registry ratio, and so its masks
+      np.testing.assert_array_equal(mask, mask_default)
+    assert keep.shape[1] + mask.shape[1] == n
+  # the step's MAE loss reads the switched masks: it changes for optical sensors only
+  params = default.init(jax.random.key(0))
+  x = ts.flatten_batch(default, jax.tree.map(jnp.asarray, synthetic_batch(default, 4)))
+  a, b = ts.mae_losses(default, params, x, jax.random.key(3)), ts.mae_losses(model, params, x, jax.random.key(3))
+  for sensor in a:
+    assert (float(a[sensor]) == float(b[sensor])) != model.spec(sensor).is_optical, sensor

@@ -46,6 +46,10 @@ def get_config(arg=None):
   # §3 / appendix: a random mask over a window's tokens (tubelets masked independently).
   # True: the same patch positions masked at every time step (VideoMAE's tube masking).
   c.mae_tube_masking = False
+  # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
+  # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a
+  # ratio in (0, 1) here masks that fraction instead for MAE (0: the registry's).
+  c.mae_mask_ratio = ml_collections.ConfigDict({"optical": 0.0, "taxel": 0.0})
   c.align_weight_max = 0.1  # appendix Phased schedule: "fixed at alpha = 0.1"
   c.align_hold_steps = 0  # appendix Phased schedule: "initialized as 0 and linearly increase"
   c.align_ramp_steps = 20_000  # appendix Phased schedule: "for the first 20,000 steps"

@@ -28,7 +28,7 @@ from experiments.runtime import files
 from htt_jax.backbone import Backbone, is_backbone, load_backbone
 from htt_jax.encode import embed_preprocessed
 from htt_jax.model import tokenizers
-from htt_jax.model.htt import HTT, ModelConfig, predictor_name
+from htt_jax.model.htt import HTT, predictor_name
 
 MAX_BLOCK = 64  # candidates per query: bounds the predictor's cost (query x candidate passes)
 PAIR_BATCH = 512  # (query, candidate) pairs per jitted predictor call
@@ -63,6 +63,7 @@ def load_source(path) -> Source:
   Raises FileNotFoundError / ValueError naming `path` when it is neither.
   """
   from experiments.training import checkpointing, trainer
+  from experiments.training.model_summary import build_model
 
   path = Path(path).expanduser().resolve()
   if not path.is_dir():
@@ -77,7 +78,7 @@ def load_source(path) -> Source:
                             f"python -m experiments.export --workdir {path})")
   bb = load_backbone(path / "backbone")
   cfg = trainer.read_workdir_config(path)
-  model = HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs)
+  model = build_model(cfg)
   if model != bb.model:
     raise ValueError(f"{path}: config.json and backbone/backbone.json describe different models")
   one_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])

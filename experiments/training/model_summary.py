@@ -13,7 +13,9 @@ from htt_jax.pretraining.synthetic_batch import synthetic_batch
 
 
 def build_model(cfg) -> HTT:
-  return HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs)
+  """The run's model: its sensors, pairs and architecture, and the MAE mask ratios it sets."""
+  ratios = {f: r for f, r in cfg.get("mae_mask_ratio", {}).items() if r}
+  return HTT.create(ModelConfig.from_config(cfg.model), cfg.sensors, cfg.pairs, mae_mask_ratio=ratios)
 
 
 def xla_flops(compiled) -> float:

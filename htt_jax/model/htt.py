@@ -76,9 +76,14 @@ class HTT:
         spec.num_tokens(self.config.image_size)  # validates the image size against the patching
 
   @classmethod
-  def create(cls, config: ModelConfig, sensor_names, pairs=()) -> "HTT":
-    return cls(config, tuple(sensor_registry.get(s) for s in sensor_names),
-               tuple(tuple(p) for p in pairs))
+  def create(cls, config: ModelConfig, sensor_names, pairs=(), mae_mask_ratio=None) -> "HTT":
+    """mae_mask_ratio: {family: ratio}, the MAE mask ratio of that family's sensors instead of
+    their registry entries'."""
+    ratios = dict(mae_mask_ratio or {})
+    specs = tuple(sensor_registry.get(s) for s in sensor_names)
+    specs = tuple(dataclasses.replace(s, mae_mask_ratio=ratios[s.family]) if s.family in ratios else s
+                  for s in specs)
+    return cls(config, specs, tuple(tuple(p) for p in pairs))
 
   # --- module definitions ---------------------------------------------------------------
   @property
