@@ -13,7 +13,8 @@ weight decay chosen on the val fold, test fold reported; a seed sets head init a
   raw_channels the model's input summarised per channel: taxel, each channel's mean and standard
                deviation over the window; optical, the window's mean and standard deviation over
                time, average-pooled to 8 x 8 x 3 (positions kept, nothing pose-invariant);
-  <net>/<readout>, net = backbone or random (the same architecture at init, seed 0):
+  <net>/<readout>, net = backbone or random (the same architecture at init; seed 0, or seeds
+               0..N-1 with --random_inits N, every init probed with every seed):
                mean     mean over tokens of T(E_i(x)) (the probes' read-out);
                max      max over tokens of T(E_i(x));
                meanmax  both, concatenated;
@@ -92,14 +93,17 @@ def feature_set_names() -> list[str]:
   return ["raw_stored", "raw_input", "raw_channels"] + [f"{n}/{r}" for n in ("backbone", "random") for r in READOUTS]
 
 
-def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print) -> dict:
-  """Probes every feature set of `feature_set_names()`, or only those named in `sets`."""
+def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, random_inits: int = 1) -> dict:
+  """Probes every feature set of `feature_set_names()`, or only those named in `sets`.
+
+  random/<readout> reads `random_inits` initialisations (seeds 0..n-1) of the architecture, each
+  probed with every seed; its mean and std are over all of them, `init_means` per init."""
   wanted = list(sets or feature_set_names())
   unknown = sorted(set(wanted) - set(feature_set_names()))
   if unknown:
     raise ValueError(f"unknown feature sets {unknown}; known: {feature_set_names()}")
   bb = load_backbone(backbone_dir)
-  out = {"data": str(data_dir), "backbone": str(backbone_dir), "seeds": list(seeds),
+  out = {"data": str(data_dir), "backbone": str(backbone_dir), "seeds": list(seeds), "random_inits": random_inits,
          "image_size": bb.model.config.image_size, "results": {}}
   for task in tasks:
     for sensor in sensors:
@@ -117,16 +121,28 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print) -> 
                               for k, f in folds.items()}
       if "raw_channels" in wanted:
         feats["raw_channels"] = {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}
-      for net in ("backbone", "random"):
-        if not any(name.startswith(net + "/") for name in wanted):
+      nets = [("backbone", bb.params)] + [
+          (f"random@{i}", probes.scratch_params(probes.scratch_model(bb.model.config, spec), i))
+          for i in range(random_inits)]
+      for net, params in nets:
+        kind = net.split("@")[0]
+        if not any(name.startswith(kind + "/") for name in wanted):
           continue
-        params = (bb.params if net == "backbone" else
-                  probes.scratch_params(probes.scratch_model(bb.model.config, spec), 0))
         per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
         for r in READOUTS:
-          if f"{net}/{r}" in wanted:
+          if f"{kind}/{r}" in wanted:
             feats[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}
-      res = {name: probe_features(data, feats[name], seeds) for name in wanted}
+      res = {}
+      for name in wanted:
+        if not name.startswith("random/"):
+          res[name] = probe_features(data, feats[name], seeds)
+          continue
+        inits = [probe_features(data, feats[f"random@{i}/{name.split('/')[1]}"], seeds)
+                 for i in range(random_inits)]
+        values = [v for r in inits for v in r["values"]]
+        res[name] = {**inits[0], "mean": float(np.mean(values)), "std": float(np.std(values)),
+                     "values": values, "init_means": [r["mean"] for r in inits],
+                     "weight_decays": [w for r in inits for w in r["weight_decays"]]}
       out["results"][f"{task}/{sensor}"] = res
       log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
           f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))
@@ -151,6 +167,8 @@ def main(argv=None) -> int:
   ap.add_argument("--sensors", default="xela,tac02,dtact9,gsmini", help="comma-separated sensors to probe")
   ap.add_argument("--tasks", default="classification,force", help="comma-separated downstream tasks")
   ap.add_argument("--seeds", type=int, default=3, help="probe seeds 0..N-1 per feature set (mean ± std)")
+  ap.add_argument("--random_inits", type=int, default=1,
+                  help="initialisations (seeds 0..N-1) of the random-weight architecture for random/* sets")
   ap.add_argument("--sets", default="", help="comma-separated feature sets to probe (default: all of them)")
   ap.add_argument("--out", default=None, help="also write the JSON here")
   ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
@@ -160,7 +178,7 @@ def main(argv=None) -> int:
     return 0
   res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
             list(range(args.seeds)), sets=[s for s in args.sets.split(",") if s],
-            log=lambda s: print(s, file=sys.stderr, flush=True))
+            log=lambda s: print(s, file=sys.stderr, flush=True), random_inits=args.random_inits)
   print(json.dumps(res, indent=1))
   if args.out:
     write_json_atomic(args.out, res)

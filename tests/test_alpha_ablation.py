@@ -1,4 +1,4 @@
-"""benchmarks.alpha_ablation's bookkeeping and benchmarks.readout's feature-set selection (the
+"""benchmarks.alpha_ablation's bookkeeping and benchmarks.readout's feature-set selection and random inits (the
 pretraining and probing they drive are tested in test_pretrain / test_probe)."""
 
 import pytest
@@ -33,3 +33,18 @@ def test_summary_is_mean_and_std_over_pretraining_seeds_and_the_table_shows_them
 def test_readout_rejects_an_unknown_feature_set_naming_it():
   with pytest.raises(ValueError, match="backbone/avg"):
     readout.run("/nonexistent", "/nonexistent", ["xela"], ["classification"], [0], sets=["backbone/avg"])
+
+
+def test_readout_averages_random_weights_over_several_initialisations(tiny_dataset, tmp_path):
+  import numpy as np
+
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  res = readout.run(tiny_dataset, tmp_path / "bb", ["xela"], ["classification"], [0, 1],
+                    sets=["backbone/mean", "random/mean"], log=lambda s: None, random_inits=2)
+  cell = res["results"]["classification/xela"]
+  assert len(cell["backbone/mean"]["values"]) == 2 and "init_means" not in cell["backbone/mean"]
+  rnd = cell["random/mean"]
+  assert len(rnd["values"]) == 4 and len(rnd["init_means"]) == 2 and res["random_inits"] == 2
+  assert rnd["mean"] == np.mean(rnd["values"])
+  assert rnd["init_means"] == [np.mean(rnd["values"][:2]), np.mean(rnd["values"][2:])]
