@@ -125,6 +125,7 @@ def pretrained_backbone(tiny_dataset, tmp_path_factory):
   return workdir / "backbone"
 
 
+@pytest.mark.slow  # ~2.5 min: pretrains, ingests, adapts and probes (each step has its own tests)
 def test_readme_walk_through_for_a_made_up_pressure_pad_ends_with_a_probe_score(pretrained_backbone,
                                                                                   tmp_path):
   commands = readme_commands()

@@ -66,6 +66,7 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, ti
     assert got[step] == ref[step], (step, got[step], ref[step])  # bitwise on CPU
 
 
+@pytest.mark.slow  # ~2.3 min; test_checkpointing restores onto another mesh in the default run
 def test_fsdp_mesh_on_4_devices_matches_one_device(reference_run, tiny_dataset, tmp_path):
   out = pr.run(pr.tiny_args(tmp_path, tiny_dataset, *RUN, "--config.export_backbone=False",
                             "--config.mesh=(('data', 2), ('fsdp', 2))", f"--config.figure_every={2 * K}"),
