@@ -175,19 +175,53 @@ def test_augment_transforms_optical_label_invariant_windows_only(tiny_dataset):
   from experiments.evaluation.probe.train import augments
   aug = dataclasses.replace(FINETUNE, steps=4, augment="dihedral")
   plain = dataclasses.replace(aug, augment="none")
+  from htt_jax import sensors
+
+  def store_spec(optical):
+    return sensors.get("gsmini") if optical else sensors.get("xela")
   for task, optical, expect in [("classification", True, True), ("slip", True, True),
-                                ("force", True, False), ("classification", False, False)]:
-    assert augments(Task(task, 3), optical, aug) is expect
-  assert not augments(Task("classification", 20), True, plain)
+                                ("force", True, False), ("force", False, False),
+                                ("classification", False, True)]:
+    assert augments(Task(task, 3), store_spec(optical), aug) is expect
+  assert not augments(Task("classification", 20), store_spec(True), plain)
   with pytest.raises(ValueError, match="augment"):
     ProbeConfig(augment="mixup")
   store = hpt_store.open_dataset(tiny_dataset)
   model_cfg = ModelConfig.from_config(htt_tiny.get_config().model)
-  for sensor, changes in (("gsmini", True), ("xela", False)):
-    data = load_task(tiny_dataset, "classification", sensor, image_size=model_cfg.image_size)
+  for sensor, task, changes in (("gsmini", "classification", True), ("xela", "classification", True),
+                                ("xela", "force", False)):
+    data = load_task(tiny_dataset, task, sensor, image_size=model_cfg.image_size)
     method = probes.scratch_method(model_cfg, store.sensor_specs[sensor])
     a = finetune(method.model, method.params_for_seed(0), data, aug, seed=0)
     b = finetune(method.model, method.params_for_seed(0), data, plain, seed=0)
     assert a["augmented"] is changes and not b["augmented"]
     same = all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(a["params"]), jax.tree.leaves(b["params"])))
     assert same is not changes
+
+
+def test_taxel_dihedral_turns_the_grid_and_each_taxels_vector_together():
+  """A field pulled towards a point p (normal load peaked at p, each taxel's (x, y) pointing at
+  p) must map to the same field about g(p) for g one of the square's 8 symmetries."""
+  from experiments.evaluation.probe.train import taxel_dihedral
+  n = 5
+  pos = np.stack(np.meshgrid(np.arange(n) - 2.0, np.arange(n) - 2.0, indexing="xy"), -1).reshape(-1, 2)
+
+  def field(p):  # [T=2, 3 * n * n] in x along columns, y along rows; channel 3 * (n * row + col) + axis
+    d = p[None] - pos
+    v = np.concatenate([d, np.exp(-(d ** 2).sum(-1, keepdims=True))], -1)
+    return np.stack([v, 2 * v]).reshape(2, -1)
+
+  rot, mirror = np.array([[0.0, 1.0], [-1.0, 0.0]]), np.diag([-1.0, 1.0])
+  group = [np.linalg.matrix_power(rot, k) for k in range(4)]
+  group += [mirror @ g for g in group]
+  rng = np.random.default_rng(0)
+  mean, std = rng.normal(size=3 * n * n), rng.uniform(0.5, 2.0, size=3 * n * n)
+  p = np.array([1.3, -0.4])
+  x = np.stack([(field(p) - mean) / std] * 64).astype(np.float32)
+  out = taxel_dihedral(x, n, (mean, std), np.random.default_rng(1)) * std + mean
+  seen = set()
+  for w in out:
+    match = [k for k, g in enumerate(group) if np.allclose(w, field(g @ p), atol=1e-4)]
+    assert len(match) == 1
+    seen.add(match[0])
+  assert seen == set(range(8))

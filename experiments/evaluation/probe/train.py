@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from data_pipelines.sim import taxel as sim_taxel
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe.data import TaskData
 from experiments.evaluation.probe.heads import LinearHead, MLPHead, Task, task_loss
@@ -60,11 +61,13 @@ class ProbeConfig:
       Kumar et al. 2022: a linear head initialised with the linear probe of the same seed, so
       finetuning starts from the probe's solution; useful when few finetuning steps are
       affordable).
-    augment: finetune only: "none", or "dihedral": each optical training window of a
-      label-invariant task (classification, slip) is seen under one of the 8 symmetries of the
-      square gel image (flips and quarter turns), drawn per window and step. Force labels carry
-      the shear's direction and taxel channels a grid layout, so force and taxel windows are
-      never transformed (the result's `augmented` says whether it applied).
+    augment: finetune only: "none", or "dihedral": each training window of a label-invariant
+      task (classification, slip) is seen under one of the 8 symmetries of the square (flips
+      and quarter turns), drawn per window and step: an optical window's gel image, or a square
+      taxel array's grid with each taxel's (x, y) vector turned with it (`TAXEL_GRIDS`). Force
+      labels carry the shear's direction, so force windows are never transformed, nor are
+      taxel sensors of unknown or non-square grid (the result's `augmented` says whether it
+      applied).
   """
 
   mode: str = "finetune"
@@ -134,9 +137,41 @@ def dihedral(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
   return out
 
 
-def augments(task: Task, optical: bool, cfg: ProbeConfig) -> bool:
-  """Whether `cfg.augment` transforms this task's windows (see ProbeConfig.augment)."""
-  return cfg.augment == "dihedral" and optical and task.name in ("classification", "slip")
+def taxel_dihedral(x: np.ndarray, grid: int, norm_stats, rng: np.random.Generator) -> np.ndarray:
+  """Normalised taxel windows [B, T, 3 * grid**2] (channel = 3 * (grid * row + col) + axis, x
+  along columns, y along rows), each under a random one of the square's 8 symmetries: the grid
+  turned k quarter turns as `dihedral` turns an image, each taxel's (x, y) turned with it, then
+  mirrored (columns reversed, x negated) for the upper four. The turn and mirror act on the
+  signal (x * std + mean, normalisation undone), then it is normalised again."""
+  mean, std = (np.asarray(a, np.float32) for a in norm_stats)
+  b, t, _ = x.shape
+  v = (x * std + mean).reshape(b, t, grid, grid, 3)
+  out = np.empty_like(v)
+  for i, k in enumerate(rng.integers(8, size=b)):
+    w = v[i]
+    for _ in range(k % 4):  # np.rot90 moves (row, col) -> (n-1-col, row): (x, y) -> (y, -x)
+      w = np.rot90(w, 1, axes=(1, 2))
+      w = np.stack([w[..., 1], -w[..., 0], w[..., 2]], -1)
+    if k >= 4:
+      w = np.stack([-w[..., 0], w[..., 1], w[..., 2]], -1)[:, :, ::-1]
+    out[i] = w
+  return ((out.reshape(b, t, -1) - mean) / std).astype(np.float32)
+
+
+# Square taxel grids with the registry's channel layout: the simulator's models of them.
+TAXEL_GRIDS = {m.name: m.rows for m in sim_taxel.MODELS.values() if m.rows == m.cols}
+
+
+def augments(task: Task, spec, cfg: ProbeConfig) -> bool:
+  """Whether `cfg.augment` transforms this task's windows of sensor `spec` (ProbeConfig.augment)."""
+  return (cfg.augment == "dihedral" and task.name in ("classification", "slip")
+          and (spec.is_optical or spec.name in TAXEL_GRIDS))
+
+
+def augment_batch(spec, x: np.ndarray, norm_stats, rng: np.random.Generator) -> np.ndarray:
+  if spec.is_optical:
+    return dihedral(x, rng)
+  return taxel_dihedral(x, TAXEL_GRIDS[spec.name], norm_stats, rng)
 
 
 def batch_indices(task: Task, y: np.ndarray, cfg: ProbeConfig, seed: int) -> np.ndarray:
@@ -304,12 +339,13 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
   step, tx = _finetune_step_fn(single_sensor_model(model, sensor), sensor, task,
                                dataclasses.replace(cfg, augment="none"))
   opt_state = tx.init(params)
-  augmented = augments(task, model.spec(sensor).is_optical, cfg)
+  spec = model.spec(sensor)
+  augmented = augments(task, spec, cfg)
   rng = np.random.default_rng([seed, 29])
   losses = []
   for k in range(cfg.steps):
     ids = idx[k]
-    x = dihedral(data.train.x[ids], rng) if augmented else data.train.x[ids]
+    x = augment_batch(spec, data.train.x[ids], data.norm_stats, rng) if augmented else data.train.x[ids]
     params, opt_state, loss = step(params, opt_state, x, targets.y_train[ids], weights)
     losses.append(loss)
     if log is not None and (k + 1) % max(cfg.steps // 4, 1) == 0:
