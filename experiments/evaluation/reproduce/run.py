@@ -77,7 +77,9 @@ class Scale:
 # scale finetunes LP-FT style: the head is the seed's linear probe (on the backbone's features,
 # random ones for Scratch), then E_i + T + head train jointly. The linear probes on cached
 # features are cheap and get 3 seeds. The unseen sensor is finetuned on classification only
-# (linear probes on all three tasks).
+# (linear probes on all three tasks). Optical classification and slip windows are finetuned under
+# random flips and quarter turns (`augment="dihedral"`: +9.5 points for Scratch, +14.7 for a
+# pretrained backbone on 9DTact at 1,000 steps; BUILD_NOTES, issue 18).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
@@ -85,7 +87,8 @@ SCALES = {
         finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
                              weight_decay=0.05, clip_norm=1.0, head="lp"),
         finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=1e-4,
-                                     warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp"),
+                                     warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp",
+                                     augment="dihedral"),
         unseen_finetune_tasks=("classification",),
         adapt=AdaptConfig(steps=300, batch_size=32, lr=5e-4, warmup_steps=30),
         unseen_episodes_per_object=None),
@@ -95,7 +98,7 @@ SCALES = {
         pretrain_overrides=(("total_steps", 10), ("checkpoint_every", 10), ("log_every", 5)),
         finetune_seeds=2, linear_seeds=2,
         finetune=ProbeConfig(mode="finetune", steps=5, batch_size=8, lr=1e-3, warmup_steps=1,
-                             head="lp"),
+                             head="lp", augment="dihedral"),
         linear=ProbeConfig(mode="linear", steps=20, batch_size=64, lr=3e-3, warmup_steps=2,
                            weight_decay_grid=(1e-4, 1.0), clip_norm=0.0),
         adapt=AdaptConfig(steps=5, batch_size=8, warmup_steps=1, log_every=5),
@@ -104,7 +107,7 @@ SCALES = {
         name="paper", pretrain_config="experiments/configs/htt_paper.py",
         finetune_seeds=3, linear_seeds=3,
         finetune=ProbeConfig(mode="finetune", steps=3000, batch_size=64, lr=1e-4, warmup_steps=300,
-                             weight_decay=0.05, clip_norm=1.0, eval_batch=256),
+                             weight_decay=0.05, clip_norm=1.0, eval_batch=256, augment="dihedral"),
         linear=ProbeConfig(mode="linear", steps=3000, batch_size=512, lr=3e-3, warmup_steps=100,
                            weight_decay_grid=LINEAR_WEIGHT_DECAYS, clip_norm=0.0, eval_batch=256),
         adapt=AdaptConfig(steps=5000, batch_size=128, lr=3e-4, warmup_steps=500)),
