@@ -77,15 +77,16 @@ class Scale:
 # scale finetunes LP-FT style: the head is the seed's linear probe (on the backbone's features,
 # random ones for Scratch), then E_i + T + head train jointly. The linear probes on cached
 # features are cheap and get 3 seeds. The unseen sensor is finetuned on classification only
-# (linear probes on all three tasks). Optical classification and slip windows are finetuned under
-# random flips and quarter turns (`augment="dihedral"`: +9.5 points for Scratch, +14.7 for a
-# pretrained backbone on 9DTact at 1,000 steps; BUILD_NOTES, issue 18).
+# (linear probes on all three tasks). Classification and slip windows are finetuned under random
+# flips and quarter turns (`augment="dihedral"`, taxel grids with their vectors): at 1,000 steps
+# +9.5 points for Scratch and +14.7 for a pretrained backbone on 9DTact, +4.6 for Scratch on
+# Xela (BUILD_NOTES, issue 18).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
         finetune_seeds=2, linear_seeds=3,
         finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
-                             weight_decay=0.05, clip_norm=1.0, head="lp"),
+                             weight_decay=0.05, clip_norm=1.0, head="lp", augment="dihedral"),
         finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=1e-4,
                                      warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp",
                                      augment="dihedral"),
