@@ -67,7 +67,8 @@ class ProbeConfig:
       taxel array's grid with each taxel's (x, y) vector turned with it (`TAXEL_GRIDS`). Force
       labels carry the shear's direction, so force windows are never transformed, nor are
       taxel sensors of unknown or non-square grid (the result's `augmented` says whether it
-      applied).
+      applied). The label is kept; the physics only roughly (an optical gel's lights and a
+      resized 4:3 frame's pixel aspect turn with the image, a taxel's own gain stays put).
   """
 
   mode: str = "finetune"
