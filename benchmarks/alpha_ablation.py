@@ -76,8 +76,8 @@ def finetune(bb, backbone_dir: Path, data_dir, sensor: str, task: str, steps: in
   data = load_task(data_dir, task, sensor, image_size=bb.model.config.image_size, norm_stats=bb.norm_stats[sensor])
   result, _ = probes.probe(probes.backbone_method(bb, sensor, "HTT", str(backbone_dir)), data, cfg, [0, 1],
                            log=None, lp_config=scale.linear)
-  metric = probe_metrics.HEADLINE[task][0]
-  return result["summary"][metric]
+  summary = result["summary"][probe_metrics.HEADLINE[task][0]]
+  return summary["mean"], summary["std"]
 
 
 def summarise(runs: dict, key: str) -> dict:

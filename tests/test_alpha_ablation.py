@@ -48,3 +48,12 @@ def test_readout_averages_random_weights_over_several_initialisations(tiny_datas
   assert len(rnd["values"]) == 4 and len(rnd["init_means"]) == 2 and res["random_inits"] == 2
   assert rnd["mean"] == np.mean(rnd["values"])
   assert rnd["init_means"] == [np.mean(rnd["values"][:2]), np.mean(rnd["values"][2:])]
+
+
+def test_finetune_returns_the_headline_mean_and_std(tiny_dataset, tmp_path):
+  from htt_jax.backbone import load_backbone
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  mean, std = alpha_ablation.finetune(load_backbone(tmp_path / "bb"), tmp_path / "bb", tiny_dataset,
+                                      "xela", "classification", steps=2)
+  assert isinstance(mean, float) and isinstance(std, float) and 0.0 <= mean <= 100.0 and std >= 0.0
