@@ -121,17 +121,18 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
                               for k, f in folds.items()}
       if "raw_channels" in wanted:
         feats["raw_channels"] = {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}
-      nets = [("backbone", bb.params)] + [
-          (f"random@{i}", probes.scratch_params(probes.scratch_model(bb.model.config, spec), i))
-          for i in range(random_inits)]
-      for net, params in nets:
-        kind = net.split("@")[0]
-        if not any(name.startswith(kind + "/") for name in wanted):
-          continue
+      def add_readouts(kind: str, net: str, params):  # kind: backbone / random; net names the features
         per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
         for r in READOUTS:
           if f"{kind}/{r}" in wanted:
             feats[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}
+
+      if any(name.startswith("backbone/") for name in wanted):
+        add_readouts("backbone", "backbone", bb.params)
+      if any(name.startswith("random/") for name in wanted):
+        for i in range(random_inits):
+          add_readouts("random", f"random@{i}",
+                       probes.scratch_params(probes.scratch_model(bb.model.config, spec), i))
       res = {}
       for name in wanted:
         if not name.startswith("random/"):

@@ -26,8 +26,8 @@ flags.DEFINE_float("lr", None, "peak learning rate (default: 3e-3 linear, 2e-4 f
 flags.DEFINE_enum("class_balance", "none", ["none", "weights", "sampling"],
                   "imbalanced classes (slip): inverse-frequency loss weights or balanced sampling")
 flags.DEFINE_enum("augment", "none", ["none", "dihedral"],
-                  "finetune: 'dihedral' shows each optical classification/slip training window "
-                  "under a random flip or quarter turn (force and taxel windows are left as they are)")
+                  "finetune: 'dihedral' shows each classification/slip training window under a random "
+                  "flip or quarter turn (gel image; square taxel grid with its vectors; force never)")
 flags.DEFINE_string("scratch_config", "experiments/configs/htt_cpu.py",
                     "architecture of --backbone scratch (a config file's `model` section)")
 flags.DEFINE_string("name", None, "method name in the outputs (default: backbone dir name / Scratch)")
