@@ -18,6 +18,8 @@ weight decay chosen on the val fold, test fold reported; a seed sets head init a
                mean     mean over tokens of T(E_i(x)) (the probes' read-out);
                max      max over tokens of T(E_i(x));
                meanmax  both, concatenated;
+               meanstd  the mean and the standard deviation over tokens, concatenated (how much
+                        each feature varies across the window: an energy, blind to phase);
                encoder  mean over tokens of E_i(x), before the trunk;
                prenorm  mean over tokens of the last trunk block's output, before the trunk's
                         final layer norm (which sets every token's scale to one).
@@ -46,7 +48,7 @@ from htt_jax.encode import sensor_params, single_sensor_model
 from htt_jax.model import blocks, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
-READOUTS = ("mean", "max", "meanmax", "encoder", "prenorm")
+READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm")
 
 
 @functools.lru_cache(maxsize=8)
@@ -60,6 +62,7 @@ def _readout_fn(model: HTT, sensor: str):
     last = state["intermediates"][f"block{model.config.trunk_depth - 1}"]["__call__"][0]
     mean, mx = z.mean(1), z.max(1)
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
+            "meanstd": jnp.concatenate([mean, z.std(1)], -1),
             "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1)}
   return jax.jit(fn)
 

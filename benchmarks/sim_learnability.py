@@ -1,6 +1,6 @@
 """Is HPT-sim learnable but not trivial? Simple numpy baselines on raw features; prints JSON.
 
-  python -m benchmarks.sim_learnability [--data DIR | --preset small] [--seed 0]
+  python -m benchmarks.sim_learnability [--data DIR | --preset small] [--seed 0] [--groups]
 
 For every sensor, on the stored windows (reference subtracted, nothing learned upstream):
   * classification (20 objects): softmax regression on pose-invariant raw statistics of the
@@ -10,6 +10,8 @@ For every sensor, on the stored windows (reference subtracted, nothing learned u
     axis against predicting the train mean;
   * slip (slip rig): softmax regression of the slip class, test macro-F1 against always
     predicting the majority class.
+With --groups, classification is also scored on each group of statistics alone and on all but
+that group (`raw_features.feature_groups`): which kind of statistic carries the object.
 The simulator is meant to sit between the two failure modes: a task near chance means the
 object signatures are too weak, one near 100 % means the nuisances (pose, depth, contact place,
 motion, noise) are too weak.
@@ -27,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from data_pipelines.store import hpt_store
-from experiments.evaluation.raw_features import stored_features
+from experiments.evaluation.raw_features import feature_groups, stored_features
 from htt_jax import sensors as sensor_registry
 
 
@@ -93,17 +95,27 @@ def _subsample(ids: np.ndarray, ds, every: int) -> np.ndarray:
   return np.asarray(keep, np.int64)
 
 
-def classification(ds, sensor: str, every: int) -> dict:
+def classification(ds, sensor: str, every: int, groups: bool = False) -> dict:
   tr = _subsample(ds.windows("classification", "train", (sensor,)), ds, every)
   te = _subsample(ds.windows("classification", "test", (sensor,)), ds, every)
   if not len(tr) or not len(te):
     return {"skipped": "no train/test windows"}
-  xtr, xte = _standardise(stored_features(ds, sensor, tr), stored_features(ds, sensor, te))
+  ftr, fte = stored_features(ds, sensor, tr), stored_features(ds, sensor, te)
   ytr, yte = ds.labels(tr, sensor)["object_id"], ds.labels(te, sensor)["object_id"]
-  w = softmax_regression(xtr, ytr, 20)
-  return {"top1": round(float(np.mean(predict(w, xte) == yte)), 4), "train_top1":
-          round(float(np.mean(predict(w, xtr) == ytr)), 4), "chance": 0.05,
-          "train_windows": int(len(tr)), "test_windows": int(len(te))}
+
+  def top1(cols) -> tuple[float, float]:
+    xtr, xte = _standardise(ftr[:, cols], fte[:, cols])
+    w = softmax_regression(xtr, ytr, 20)
+    return (round(float(np.mean(predict(w, xte) == yte)), 4), round(float(np.mean(predict(w, xtr) == ytr)), 4))
+
+  everything = np.arange(ftr.shape[1])
+  test, train = top1(everything)
+  out = {"top1": test, "train_top1": train, "chance": 0.05,
+         "train_windows": int(len(tr)), "test_windows": int(len(te))}
+  if groups:
+    out["groups"] = {name: {"alone": top1(cols)[0], "all_but": top1(np.setdiff1d(everything, cols))[0]}
+                     for name, cols in feature_groups(ds.sensor_specs[sensor]).items()}
+  return out
 
 
 def force(ds, sensor: str, every: int) -> dict:
@@ -139,14 +151,14 @@ def slip(ds, sensor: str, every: int) -> dict:
           "test_class_counts": np.bincount(yte, minlength=3).tolist()}
 
 
-def run(data: Path, every: int = 2) -> dict:
+def run(data: Path, every: int = 2, groups: bool = False) -> dict:
   ds = hpt_store.open_dataset(data)
   out = {"dataset": str(data), "preset": ds.manifest["provenance"].get("preset", {}).get("name"),
          "window_subsample": every, "classification": {}, "force": {}, "slip": {}}
   names = [s for s in ds.sensor_names]
   for s in names:
     if sensor_registry.get(s).pretrain:
-      out["classification"][s] = classification(ds, s, every)
+      out["classification"][s] = classification(ds, s, every, groups)
   for s in names:
     out["force"][s] = force(ds, s, every)
     out["slip"][s] = slip(ds, s, every)
@@ -159,15 +171,17 @@ def main(argv=None) -> int:
   ap.add_argument("--preset", default="small", help="HPT-sim preset to simulate without --data")
   ap.add_argument("--seed", type=int, default=0, help="simulator seed without --data")
   ap.add_argument("--every", type=int, default=2, help="use every n-th window of an episode")
+  ap.add_argument("--groups", action="store_true",
+                  help="also score classification on each group of statistics alone and on all but it")
   args = ap.parse_args(argv)
   t0 = time.perf_counter()
   if args.data:
-    result = run(Path(args.data), args.every)
+    result = run(Path(args.data), args.every, args.groups)
   else:
     from data_pipelines.sim import simulator
     with tempfile.TemporaryDirectory() as tmp:
       path = simulator.generate(Path(tmp) / args.preset, preset=args.preset, seed=args.seed)
-      result = run(path, args.every)
+      result = run(path, args.every, args.groups)
   result["seconds"] = round(time.perf_counter() - t0, 1)
   print(json.dumps(result, indent=1))
   return 0

@@ -57,3 +57,19 @@ def test_finetune_returns_the_headline_mean_and_std(tiny_dataset, tmp_path):
   mean, std = alpha_ablation.finetune(load_backbone(tmp_path / "bb"), tmp_path / "bb", tiny_dataset,
                                       "xela", "classification", steps=2)
   assert isinstance(mean, float) and isinstance(std, float) and 0.0 <= mean <= 100.0 and std >= 0.0
+
+
+def test_readouts_pool_the_same_tokens_the_probes_embed(tiny_dataset, tmp_path):
+  import numpy as np
+
+  from htt_jax.backbone import load_backbone
+  from htt_jax.encode import embed_preprocessed
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  bb = load_backbone(tmp_path / "bb")
+  x = np.random.default_rng(0).normal(size=(3,) + bb.model.window_shape("xela")).astype(np.float32)
+  tokens = embed_preprocessed(bb.model, bb.params, "xela", x, pool=False)
+  feats = readout.readouts(bb.model, bb.params, "xela", x, batch=2)
+  np.testing.assert_allclose(feats["mean"], tokens.mean(1), atol=1e-5)
+  np.testing.assert_allclose(feats["meanstd"], np.concatenate([tokens.mean(1), tokens.std(1)], -1), atol=1e-5)
+  np.testing.assert_allclose(feats["meanmax"][:, tokens.shape[-1]:], tokens.max(1), atol=1e-5)

@@ -4,6 +4,8 @@
                     (`benchmarks.sim_learnability`'s softmax / ridge baselines use them);
   input_features    the same statistics of model-ready windows (resized, un-normalised back to
                     reference-subtracted units): what survives the model's input;
+  feature_groups    which columns of those statistics are which kind of statistic (for asking
+                    which kind carries a label: `benchmarks.sim_learnability --groups`);
   channel_features  model-ready windows summarised per channel (taxel: each channel's mean and
                     std over the window; optical: mean and std over time, pooled to 8 x 8 x 3).
 """
@@ -65,6 +67,21 @@ def taxel_features(d: np.ndarray) -> np.ndarray:
   vib = np.abs(np.diff(v, axis=1)).mean((1, 2))      # [n, 3] high-frequency energy per axis
   rng_ = (v.max(1) - v.min(1)).mean(1)               # [n, 3] change within the window
   return np.concatenate([zs, frac, total, np.sort(shear, 1), np.log1p(vib), rng_], 1)
+
+
+def feature_groups(spec: SensorSpec) -> dict[str, np.ndarray]:
+  """{group: column indices} of `stored_features` / `input_features` for `spec`, in column order.
+
+  Optical: quantiles (6), histogram (7), power (8 radial bands), colour (6), motion (1).
+  Taxel (n taxels): sorted_load (n), load_fraction (n), total (1), shear (n), vibration (3),
+  range (3)."""
+  if spec.is_optical:
+    widths = {"quantiles": 6, "histogram": 7, "power": 8, "colour": 6, "motion": 1}
+  else:
+    n = spec.frame_shape[-1] // 3
+    widths = {"sorted_load": n, "load_fraction": n, "total": 1, "shear": n, "vibration": 3, "range": 3}
+  ends = np.cumsum(list(widths.values()))
+  return {name: np.arange(end - width, end) for (name, width), end in zip(widths.items(), ends)}
 
 
 def input_features(spec: SensorSpec, x: np.ndarray, norm_stats, batch: int = 256) -> np.ndarray:
