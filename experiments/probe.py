@@ -28,6 +28,9 @@ flags.DEFINE_enum("class_balance", "none", ["none", "weights", "sampling"],
 flags.DEFINE_enum("augment", "none", ["none", "dihedral"],
                   "finetune: 'dihedral' shows each classification/slip training window under a random "
                   "flip or quarter turn (gel image; square taxel grid with its vectors; force never)")
+flags.DEFINE_enum("pool", "mean", ["mean", "meanstd"],
+                  "what the head reads: the mean over tokens (paper), or the mean and standard deviation "
+                  "over tokens concatenated")
 flags.DEFINE_string("scratch_config", "experiments/configs/htt_cpu.py",
                     "architecture of --backbone scratch (a config file's `model` section)")
 flags.DEFINE_string("name", None, "method name in the outputs (default: backbone dir name / Scratch)")
@@ -41,7 +44,7 @@ def main(argv):
   from experiments.evaluation.probe import run as probes
   from experiments.evaluation.probe.train import default_config
   cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
-                       class_balance=f.class_balance, augment=f.augment)
+                       class_balance=f.class_balance, augment=f.augment, pool=f.pool)
   probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
                    cfg=cfg, scratch_config=f.scratch_config, method_name=f.name)
 

@@ -225,3 +225,23 @@ def test_taxel_dihedral_turns_the_grid_and_each_taxels_vector_together():
     assert len(match) == 1
     seen.add(match[0])
   assert seen == set(range(8))
+
+
+def test_meanstd_pool_reads_the_mean_and_std_over_tokens_in_linear_and_finetune(tiny_dataset, tmp_path):
+  from experiments.evaluation.probe.train import pooled_features
+  from htt_jax.encode import embed_preprocessed
+
+  bb = make_backbone(tiny_dataset, tmp_path / "bb")
+  x = np.random.default_rng(0).normal(size=(21,) + bb.model.window_shape("xela")).astype(np.float32)
+  tokens = embed_preprocessed(bb.model, bb.params, "xela", x, pool=False)
+  feats = pooled_features(bb.model, bb.params, "xela", x, batch=2, pool="meanstd")  # 2 chunks of 16
+  np.testing.assert_allclose(feats, np.concatenate([tokens.mean(1), tokens.std(1)], -1), atol=1e-5)
+  np.testing.assert_allclose(pooled_features(bb.model, bb.params, "xela", x, batch=2), feats[:, :bb.model.config.dim],
+                             atol=1e-5)
+  data = TaskData(sensor="xela", task=Task("classification", 20), train=Fold(x[:16], np.arange(16) % 2, np.arange(16)),
+                  test=Fold(x[16:], np.arange(5) % 2, np.arange(5)), class_names=tuple(map(str, range(20))),
+                  data_dir="synthetic", norm_stats=(np.zeros(48), np.ones(48)))
+  run = finetune(bb.model, bb.params, data, dataclasses.replace(FINETUNE, steps=3, pool="meanstd"), seed=0)
+  assert run["params"]["head"]["hidden"]["kernel"].shape[0] == 2 * bb.model.config.dim
+  with pytest.raises(ValueError, match="pool.*'max'"):
+    ProbeConfig(pool="max")

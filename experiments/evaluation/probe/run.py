@@ -117,7 +117,7 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
       if linear_cfg.weight_decay_grid and data.val is not None:
         folds["val"] = data.val
       feats = {k: (method.features(data, k) if method.features is not None else
-                   pooled_features(method.model, params, sensor, f.x, cfg.eval_batch))
+                   pooled_features(method.model, params, sensor, f.x, cfg.eval_batch, cfg.pool))
                for k, f in folds.items()}
     if linear_cfg is not None:
       run = train_linear(data, feats["train"], feats["test"], linear_cfg, seed,

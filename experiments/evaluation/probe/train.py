@@ -1,6 +1,7 @@
 """Training one probe: a linear head on frozen embeddings, or E_i + T + an MLP head finetuned.
 
-  linear:   pooled = mean_n T(E_i(x))_n, computed once with the frozen backbone; the features
+  linear:   pooled = mean_n T(E_i(x))_n (or, with pool="meanstd", the mean and standard deviation
+            over tokens concatenated), computed once with the frozen backbone; the features
             are standardised with the training fold's statistics and a linear head is trained
             with mini-batch AdamW, the whole loop one jitted `lax.scan`. With a weight-decay grid
             one head is trained per value and the one with the best validation-fold metric is
@@ -33,6 +34,7 @@ from htt_jax.pretraining.optimizer import decay_mask
 
 BALANCE = ("none", "weights", "sampling")
 AUGMENTS = ("none", "dihedral")
+POOLS = ("mean", "meanstd")
 # The weight decays a linear probe selects from on the validation fold (AdamW's decoupled decay,
 # scaled by the learning rate: at lr 3e-3 over 1,000 steps, 10 shrinks an unused weight ~1e-6-fold,
 # 1e-4 not at all).
@@ -69,6 +71,11 @@ class ProbeConfig:
       taxel sensors of unknown or non-square grid (the result's `augmented` says whether it
       applied). The label is kept; the physics only roughly (an optical gel's lights and a
       resized 4:3 frame's pixel aspect turn with the image, a taxel's own gain stays put).
+    pool: how the head sees the tokens T(E_i(x)): "mean" over tokens (DESIGN §9, the paper), or
+      "meanstd": the mean and the standard deviation over tokens, concatenated ([B, 2D]): how
+      much each feature varies across the window, an energy blind to where in the window it
+      is, which is what the optical sensors' object signal is (the gel image's power spectrum;
+      BUILD_NOTES "Pretraining pays off").
   """
 
   mode: str = "finetune"
@@ -83,6 +90,7 @@ class ProbeConfig:
   eval_batch: int = 64
   head: str = "mlp"
   augment: str = "none"
+  pool: str = "mean"
 
   def __post_init__(self):
     if self.mode not in ("linear", "finetune"):
@@ -91,6 +99,8 @@ class ProbeConfig:
       raise ValueError(f"class_balance must be one of {BALANCE}, got {self.class_balance!r}")
     if self.augment not in AUGMENTS:
       raise ValueError(f"probe augment must be one of {AUGMENTS}, got {self.augment!r}")
+    if self.pool not in POOLS:
+      raise ValueError(f"probe pool must be one of {POOLS}, got {self.pool!r}")
     if self.head not in ("mlp", "lp"):
       raise ValueError(f"probe head must be 'mlp' or 'lp', got {self.head!r}")
     if any(not wd >= 0 for wd in self.weight_decay_grid):
@@ -247,8 +257,26 @@ def _linear_train_fn(task: Task, cfg: ProbeConfig):
   return jax.jit(train)
 
 
-def pooled_features(model: HTT, params, sensor: str, x: np.ndarray, batch: int) -> np.ndarray:
-  return embed_preprocessed(model, params, sensor, x, pool=True, batch_size=batch)
+def pool_tokens(tokens_BxNxD, pool: str):
+  """[B, D] mean over tokens, or [B, 2D] mean and standard deviation ("meanstd"); numpy or jax."""
+  mean = tokens_BxNxD.mean(axis=1)
+  if pool == "mean":
+    return mean
+  xp = jnp if isinstance(tokens_BxNxD, jax.Array) else np
+  return xp.concatenate([mean, tokens_BxNxD.std(axis=1)], axis=-1)
+
+
+def pooled_dim(model: HTT, pool: str) -> int:
+  return model.config.dim * (2 if pool == "meanstd" else 1)
+
+
+def pooled_features(model: HTT, params, sensor: str, x: np.ndarray, batch: int, pool: str = "mean") -> np.ndarray:
+  if pool == "mean":
+    return embed_preprocessed(model, params, sensor, x, pool=True, batch_size=batch)
+  chunk = 8 * batch  # tokens of a chunk, not of every window at once
+  return np.concatenate([pool_tokens(embed_preprocessed(model, params, sensor, x[i:i + chunk], pool=False,
+                                                        batch_size=batch), pool)
+                         for i in range(0, max(len(x), 1), chunk)]).astype(np.float32)
 
 
 def train_linear(data: TaskData, feats_train: np.ndarray, feats_test: np.ndarray,
@@ -309,7 +337,7 @@ def _finetune_step_fn(model: HTT, sensor: str, task: Task, cfg: ProbeConfig):
   head, tx = _head(task, cfg), _optimizer(cfg)
 
   def loss_fn(params, x, y, weights_K):
-    pooled = embed(model, params, sensor, x).astype(jnp.float32).mean(axis=1)
+    pooled = pool_tokens(embed(model, params, sensor, x).astype(jnp.float32), cfg.pool)
     return task_loss(task, head.apply({"params": params["head"]}, pooled), y, weights_K)
 
   def step(params, opt_state, x, y, weights_K):
@@ -337,7 +365,7 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
     if cfg.head == "lp":
       raise ValueError("finetune with head='lp' needs the linear probe's head_params (LP-FT)")
     head_params = head.init(jax.random.fold_in(jax.random.key(seed), 7),
-                            jnp.zeros((1, model.config.dim), jnp.float32))["params"]
+                            jnp.zeros((1, pooled_dim(model, cfg.pool)), jnp.float32))["params"]
   # Copies: the step donates its inputs, and the caller's backbone must stay as it was.
   params = jax.tree.map(jnp.array, {**sensor_params(backbone_params, sensor), "head": head_params})
   # The step does not depend on the augmentation: one compile serves both.
@@ -359,7 +387,7 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
   if not np.all(np.isfinite(losses)):
     raise FloatingPointError(f"finetune {sensor}/{task.name} seed {seed}: non-finite loss at step "
                              f"{int(np.argmin(np.isfinite(losses)))}")
-  pooled = pooled_features(model, params, sensor, data.test.x, cfg.eval_batch)
+  pooled = pooled_features(model, params, sensor, data.test.x, cfg.eval_batch, cfg.pool)
   out = head.apply({"params": params["head"]}, jnp.asarray(pooled))
   y_pred = targets.decode(task, out)
   return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred,
