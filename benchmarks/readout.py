@@ -41,7 +41,7 @@ from experiments.evaluation import raw_features
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import run as probes
 from experiments.evaluation.probe.data import TaskData, load_task
-from experiments.evaluation.probe.train import default_config, train_linear
+from experiments.evaluation.probe.train import default_config, pool_tokens, train_linear
 from experiments.runtime.files import write_json_atomic
 from htt_jax.backbone import load_backbone
 from htt_jax.encode import sensor_params, single_sensor_model
@@ -62,7 +62,7 @@ def _readout_fn(model: HTT, sensor: str):
     last = state["intermediates"][f"block{model.config.trunk_depth - 1}"]["__call__"][0]
     mean, mx = z.mean(1), z.max(1)
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
-            "meanstd": jnp.concatenate([mean, z.std(1)], -1),
+            "meanstd": pool_tokens(z, "meanstd"),
             "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1)}
   return jax.jit(fn)
 

@@ -1,4 +1,4 @@
-"""Task heads on mean-pooled trunk tokens (DESIGN §9) and the tasks they solve.
+"""Task heads on pooled trunk tokens (the mean, DESIGN §9; or `ProbeConfig.pool`) and the tasks they solve.
 
   linear probe: standardise(pooled [B, D]) -> Dense(out)      (frozen backbone)
   finetune:     pooled [B, D] -> Dense(D) -> GELU -> Dense(out) (trained with E_i + T)
