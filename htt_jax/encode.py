@@ -38,19 +38,23 @@ def single_sensor_model(model: HTT, sensor: str) -> HTT:
   return HTT(model.config, (model.spec(sensor),), ())
 
 
-def embedding_fn(model: HTT, sensor: str, pool: bool):
+def embedding_fn(model: HTT, sensor: str, pool):
   """jit(params, x [B, *window]) -> [B, D] (pool) or [B, N, D]; one compile per batch size.
 
-  `params` is {'encoders': {sensor: ...}, 'trunk': ...} (see `sensor_params`).
+  `params` is {'encoders': {sensor: ...}, 'trunk': ...} (see `sensor_params`). `pool` may also
+  be a function of the tokens [B, N, D] run inside the jit (another pooling); compiles are
+  cached on it, so pass the same (module-level) object each time.
   """
-  return _embedding_fn(single_sensor_model(model, sensor), sensor, bool(pool))
+  return _embedding_fn(single_sensor_model(model, sensor), sensor, pool if callable(pool) else bool(pool))
 
 
 @functools.lru_cache(maxsize=64)
-def _embedding_fn(model: HTT, sensor: str, pool: bool):
+def _embedding_fn(model: HTT, sensor: str, pool):
 
   def fn(params, x):
     tokens = embed(model, params, sensor, x).astype(jnp.float32)
+    if callable(pool):
+      return pool(tokens)
     return tokens.mean(axis=1) if pool else tokens
 
   return jax.jit(fn)
@@ -69,7 +73,7 @@ def _bucket(n: int, batch_size: int) -> int:
   return min(batch_size, 1 << max(n - 1, 0).bit_length())
 
 
-def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool: bool = True,
+def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool=True,
                        batch_size: int = DEFAULT_BATCH) -> np.ndarray:
   """Embeddings of model-ready windows x [n, *model.window_shape(sensor)] -> float32 numpy.
 
@@ -80,7 +84,7 @@ def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool: bool =
   if x.shape[1:] != model.window_shape(sensor):
     raise ValueError(f"sensor {sensor!r}: model-ready windows must be [n, "
                      f"{', '.join(map(str, model.window_shape(sensor)))}], got {x.shape}")
-  fn = embedding_fn(model, sensor, bool(pool))
+  fn = embedding_fn(model, sensor, pool)
   p = sensor_params(params, sensor)
   out = []
   for i in range(0, len(x), batch_size):
@@ -90,8 +94,8 @@ def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool: bool =
       chunk = np.concatenate([chunk, np.zeros((size - len(chunk),) + chunk.shape[1:], chunk.dtype)])
     out.append(np.asarray(fn(p, chunk))[:min(batch_size, len(x) - i)])
   if not out:
-    d = model.config.dim
-    return np.zeros((0, d) if pool else (0, model.num_tokens(sensor), d), np.float32)
+    tokens = np.zeros((0, model.num_tokens(sensor), model.config.dim), np.float32)
+    return np.asarray(pool(tokens) if callable(pool) else tokens.mean(1) if pool else tokens, np.float32)
   return np.concatenate(out)
 
 

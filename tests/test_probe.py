@@ -234,7 +234,7 @@ def test_meanstd_pool_reads_the_mean_and_std_over_tokens_in_linear_and_finetune(
   bb = make_backbone(tiny_dataset, tmp_path / "bb")
   x = np.random.default_rng(0).normal(size=(21,) + bb.model.window_shape("xela")).astype(np.float32)
   tokens = embed_preprocessed(bb.model, bb.params, "xela", x, pool=False)
-  feats = pooled_features(bb.model, bb.params, "xela", x, batch=2, pool="meanstd")  # 2 chunks of 16
+  feats = pooled_features(bb.model, bb.params, "xela", x, batch=2, pool="meanstd")
   np.testing.assert_allclose(feats, np.concatenate([tokens.mean(1), tokens.std(1)], -1), atol=1e-5)
   np.testing.assert_allclose(pooled_features(bb.model, bb.params, "xela", x, batch=2), feats[:, :bb.model.config.dim],
                              atol=1e-5)

@@ -258,25 +258,17 @@ def _linear_train_fn(task: Task, cfg: ProbeConfig):
 
 
 def pool_tokens(tokens_BxNxD, pool: str):
-  """[B, D] mean over tokens, or [B, 2D] mean and standard deviation ("meanstd"); numpy or jax."""
+  """[B, D] mean over tokens, or [B, 2D] mean and standard deviation ("meanstd")."""
   mean = tokens_BxNxD.mean(axis=1)
-  if pool == "mean":
-    return mean
-  xp = jnp if isinstance(tokens_BxNxD, jax.Array) else np
-  return xp.concatenate([mean, tokens_BxNxD.std(axis=1)], axis=-1)
+  return mean if pool == "mean" else jnp.concatenate([mean, tokens_BxNxD.std(axis=1)], axis=-1)
 
 
-def pooled_dim(model: HTT, pool: str) -> int:
-  return model.config.dim * (2 if pool == "meanstd" else 1)
+# One object per pool, so the jitted embedding (cached on it) compiles once per pool.
+_POOL_FNS = {pool: functools.partial(pool_tokens, pool=pool) for pool in POOLS}
 
 
 def pooled_features(model: HTT, params, sensor: str, x: np.ndarray, batch: int, pool: str = "mean") -> np.ndarray:
-  if pool == "mean":
-    return embed_preprocessed(model, params, sensor, x, pool=True, batch_size=batch)
-  chunk = 8 * batch  # tokens of a chunk, not of every window at once
-  return np.concatenate([pool_tokens(embed_preprocessed(model, params, sensor, x[i:i + chunk], pool=False,
-                                                        batch_size=batch), pool)
-                         for i in range(0, max(len(x), 1), chunk)]).astype(np.float32)
+  return embed_preprocessed(model, params, sensor, x, pool=_POOL_FNS[pool], batch_size=batch)
 
 
 def train_linear(data: TaskData, feats_train: np.ndarray, feats_test: np.ndarray,
@@ -365,7 +357,7 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
     if cfg.head == "lp":
       raise ValueError("finetune with head='lp' needs the linear probe's head_params (LP-FT)")
     head_params = head.init(jax.random.fold_in(jax.random.key(seed), 7),
-                            jnp.zeros((1, pooled_dim(model, cfg.pool)), jnp.float32))["params"]
+                            pool_tokens(jnp.zeros((1, 1, model.config.dim), jnp.float32), cfg.pool))["params"]
   # Copies: the step donates its inputs, and the caller's backbone must stay as it was.
   params = jax.tree.map(jnp.array, {**sensor_params(backbone_params, sensor), "head": head_params})
   # The step does not depend on the augmentation: one compile serves both.
