@@ -119,6 +119,16 @@ def test_tube_masking_masks_the_same_positions_at_every_time(setup):
       np.testing.assert_array_equal(mask, ref[1])
 
 
+def test_taxel_drop_changes_the_taxel_mae_only(setup):
+  _, model, params, x = setup
+  rng = jax.random.key(3)
+  plain = ts.mae_losses(model, params, x, rng)
+  dropped = ts.mae_losses(model, params, x, rng, ts.MaeSettings(taxel_drop=0.5))
+  for sensor in plain:
+    same = np.isclose(float(plain[sensor]), float(dropped[sensor]), rtol=1e-6)
+    assert same == model.spec(sensor).is_optical, sensor
+
+
 def test_visible_target_tokens_ignore_masked_values(setup):
   _, model, params, x = setup
   rng = jax.random.key(4)

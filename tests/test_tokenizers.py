@@ -54,3 +54,16 @@ def test_masking_differs_across_samples_and_steps():
   sets_a = {frozenset(np.asarray(k).tolist()) for k in keep_a}
   assert len(sets_a) == 16  # every sample has its own mask
   assert not np.array_equal(np.sort(keep_a, 1), np.sort(keep_b, 1))  # and every step
+
+
+@pytest.mark.parametrize("name,taxels", [("xela", 16), ("tac02", 25)])
+def test_drop_taxels_blanks_whole_taxels_at_every_time(name, taxels):
+  spec = sensors.get(name)
+  x = np.random.default_rng(1).normal(size=(6, 3, spec.patch_time * spec.channels)).astype(np.float32)
+  out = np.asarray(tokenizers.drop_taxels(jax.random.key(2), spec, x, 0.5))
+  x4, out4 = (a.reshape(6, 3, spec.patch_time, taxels, 3) for a in (x, out))
+  blank = np.all(out4 == 0, axis=(1, 2, 4))  # [B, taxels]: every axis, time and token of a taxel
+  assert np.all(blank.sum(1) == round(0.5 * taxels))
+  kept = ~blank
+  np.testing.assert_array_equal(out4.transpose(0, 3, 1, 2, 4)[kept], x4.transpose(0, 3, 1, 2, 4)[kept])
+  assert len({tuple(b) for b in blank}) > 1  # the blanked taxels differ between samples

@@ -46,6 +46,10 @@ def get_config(arg=None):
   # §3 / appendix: a random mask over a window's tokens (tubelets masked independently).
   # True: the same patch positions masked at every time step (VideoMAE's tube masking).
   c.mae_tube_masking = False
+  # Not in the paper (0): the fraction of a taxel sensor's taxels blanked, the same ones at every
+  # time, in the visible tokens of its MAE pass; the masked tokens' targets keep them all, so the
+  # encoder must infer a taxel's load from its neighbours (BUILD_NOTES issue 18).
+  c.mae_taxel_drop = 0.0
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
   # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a
   # ratio in (0, 1) here masks that fraction instead for MAE (0: the registry's).

@@ -79,6 +79,24 @@ def tube_masking(rng, batch: int, time_tokens: int, num_tokens: int, ratio: floa
           (offsets + mask_s[:, None, :]).reshape(batch, -1))
 
 
+def drop_taxels(rng, spec: SensorSpec, patches_BxKxP, ratio: float):
+  """Blanks (sets to 0, the store's per-channel mean) round(ratio * taxels) taxels of each
+  sample, all of their axes, in every one of its temporal patches [B, K, patch_time * C].
+
+  Taxel channels come as (x, y, z) triples, channel = 3 * taxel + axis (every registry taxel
+  layout); a sensor whose channel count is not a multiple of 3 is treated as one axis per taxel.
+  """
+  c = spec.channels
+  axes = 3 if c % 3 == 0 else 1
+  taxels = c // axes
+  n_drop = min(max(int(round(ratio * taxels)), 1), taxels - 1)
+  b, k, _ = patches_BxKxP.shape
+  u = jax.random.uniform(rng, (b, taxels))
+  keep_BxC = jnp.repeat(u > jnp.sort(u, axis=1)[:, n_drop - 1:n_drop], axes, axis=1)
+  x = patches_BxKxP.reshape(b, k, spec.patch_time, c)
+  return jnp.where(keep_BxC[:, None, None, :], x, 0).reshape(b, k, -1)
+
+
 def gather_tokens(x_BxNxD, ids_BxK):
   """x[b, ids[b]] for every sample: [B, N, D], [B, K] -> [B, K, D]."""
   return jnp.take_along_axis(x_BxNxD, ids_BxK[..., None], axis=1)

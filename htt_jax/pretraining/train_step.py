@@ -81,14 +81,19 @@ class MaeSettings:
     norm(.)); the others reconstruct the patches as they are (store-normalised per channel).
   tube_masking: optical sensors mask the same patch positions at every time step
     (`tokenizers.tube_masking`) instead of tokens independently.
+  taxel_drop: fraction of a taxel window's taxels blanked in its *visible* tokens
+    (`tokenizers.drop_taxels`: the same taxels at every time, all axes of each); the masked
+    tokens' targets keep every taxel. 0 (the paper): visible tokens as they are.
   """
 
   norm_pix_families: tuple[str, ...] = ("optical", "taxel")
   tube_masking: bool = False
+  taxel_drop: float = 0.0
 
   @classmethod
   def from_config(cls, config) -> "MaeSettings":
-    return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking))
+    return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking),
+               float(config.mae_taxel_drop))
 
   def norm_pix(self, spec) -> bool:
     return spec.family in self.norm_pix_families
@@ -113,8 +118,11 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
     keep, mask = mae_masks(model, sensor, _sensor_rng(rng, model, sensor), patches[sensor].shape[0],
                            settings)
     ids[sensor] = (keep, mask)
-    visible[sensor] = model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches[sensor], keep),
-                                          keep)
+    seen = tokenizers.gather_tokens(patches[sensor], keep)
+    if settings.taxel_drop and not spec.is_optical:
+      drop_rng = jax.random.fold_in(_sensor_rng(rng, model, sensor), 1)
+      seen = tokenizers.drop_taxels(drop_rng, spec, seen, settings.taxel_drop)
+    visible[sensor] = model.encode_tokens(params, sensor, seen, keep)
   z_v = trunk_by_length(model, params, visible)
   out = {}
   for sensor, (keep, mask) in ids.items():
@@ -184,7 +192,8 @@ ALIGN_GRAD_GROUPS = ("trunk", "predictors")
 def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Callable:
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
-  config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking, align_weight_max,
+  config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
+  mae_taxel_drop, align_weight_max,
   align_hold_steps, align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
