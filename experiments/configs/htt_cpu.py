@@ -18,15 +18,21 @@ def get_config(arg=None):
   c.model.decoder_depth = 1
   c.model.predictor_depth = 1
   c.batch_size = 64
-  # 450 steps: the whole main job (data generation ~3.3 min + training) fits ~10 minutes on 2
-  # cores; in a 1,000-step run of this config the optical MAE losses went 0.77 -> 0.75 (mean of
-  # both sensors) from step 450 to step 1,000 (BUILD_NOTES "CPU default config").
-  c.total_steps = 450
+  # The paper's literal objective and schedule (htt_paper.py) at 450 steps gave a backbone barely
+  # better than random weights (BUILD_NOTES, issue 18). Measured levers, kept here:
+  # - norm-pix off: the target keeps each patch's level and scale, which carry the load (E1);
+  # - peak lr 1e-3 (E6) and more MAE steps: 1,800 MAE-only steps put optical classification
+  #   +8 (9DTact) / +7 (GSMini) points above random weights over 3 seeds, +2 / +3 at 450 (E9, E6);
+  # - alignment only in a short last phase: late alignment read out as MAE alone did (E10), and
+  #   a step with alpha > 0 costs 2.6 steps at alpha = 0, so the run stays near 10 minutes.
+  c.mae_norm_pix_families = ()
+  c.optim.peak_lr = 1e-3
+  c.total_steps = 1500
   c.optim.warmup_steps = 50
-  c.align_hold_steps = 50  # MAE alone first, then ramp alpha (paper's phased schedule, scaled)
-  c.align_ramp_steps = 150
+  c.align_hold_steps = 1300  # MAE alone, then alpha ramps to 0.1 and holds for the last 100 steps
+  c.align_ramp_steps = 100
   c.data.preset = "small"
-  c.log_every = 25
-  c.checkpoint_every = 150
-  c.figure_every = 150
+  c.log_every = 50
+  c.checkpoint_every = 250
+  c.figure_every = 500
   return c
