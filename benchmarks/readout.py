@@ -49,6 +49,7 @@ from htt_jax.model import blocks, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
 READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm")
+RIDGE_LAMBDAS = tuple(10.0 ** k for k in range(-3, 6))
 
 
 @functools.lru_cache(maxsize=8)
@@ -81,9 +82,36 @@ def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -
   return {k: np.concatenate([part[k] for part in parts]) for k in READOUTS}
 
 
-def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds) -> dict:
-  cfg = default_config("linear")
+def fit_ridge(f_train, y_train, f_val, y_val, f_eval, lambdas=RIDGE_LAMBDAS):
+  """Closed-form ridge on features standardised with the training fold's statistics, targets
+  standardised per axis, lambda chosen by the val fold's mean absolute error.
+
+  Returns (predictions for f_eval, lambda)."""
+  mu, sd = f_train.mean(0), f_train.std(0) + 1e-6
+  z_tr, z_val, z_ev = ((np.asarray(f, np.float64) - mu) / sd for f in (f_train, f_val, f_eval))
+  y_mu, y_sd = y_train.mean(0), y_train.std(0) + 1e-12
+  gram, rhs = z_tr.T @ z_tr, z_tr.T @ ((y_train - y_mu) / y_sd)
+  best = None
+  for lam in lambdas:
+    w = np.linalg.solve(gram + lam * np.eye(len(gram)), rhs)
+    err = np.abs(z_val @ w * y_sd + y_mu - y_val).mean()
+    if best is None or err < best[0]:
+      best = (err, w, lam)
+  return z_ev @ best[1] * y_sd + y_mu, best[2]
+
+
+def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds, probe: str = "linear") -> dict:
   metric = probe_metrics.HEADLINE[data.task.name][0]
+  if probe == "ridge":  # deterministic: no seeds
+    if data.task.name != "force":
+      raise ValueError(f"--probe ridge reads the regression task (force), not {data.task.name!r}")
+    if "val" not in feats:
+      raise ValueError(f"--probe ridge chooses lambda on the val fold; {data.sensor!r} {data.task.name} has none")
+    y_pred, lam = fit_ridge(feats["train"], data.train.y, feats["val"], data.val.y, feats["test"])
+    value = probe_metrics.force_metrics(data.test.y, y_pred)[metric]
+    return {"metric": metric, "mean": float(value), "std": 0.0, "values": [float(value)],
+            "dim": int(feats["train"].shape[1]), "lambda": float(lam)}
+  cfg = default_config("linear")
   runs = [train_linear(data, feats["train"], feats["test"], cfg, seed, feats_val=feats.get("val"))
           for seed in seeds]
   values = [r["metrics"][metric] for r in runs]
@@ -96,8 +124,10 @@ def feature_set_names() -> list[str]:
   return ["raw_stored", "raw_input", "raw_channels"] + [f"{n}/{r}" for n in ("backbone", "random") for r in READOUTS]
 
 
-def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, random_inits: int = 1) -> dict:
-  """Probes every feature set of `feature_set_names()`, or only those named in `sets`.
+def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, random_inits: int = 1,
+        probe: str = "linear") -> dict:
+  """Probes every feature set of `feature_set_names()`, or only those named in `sets`, with the
+  project's linear probe or (probe="ridge", force only) a closed-form ridge (`fit_ridge`).
 
   random/<readout> reads `random_inits` initialisations (seeds 0..n-1) of the architecture, each
   probed with every seed; its mean and std are over all of them, `init_means` per init."""
@@ -107,7 +137,7 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
     raise ValueError(f"unknown feature sets {unknown}; known: {feature_set_names()}")
   bb = load_backbone(backbone_dir)
   out = {"data": str(data_dir), "backbone": str(backbone_dir), "seeds": list(seeds), "random_inits": random_inits,
-         "image_size": bb.model.config.image_size, "results": {}}
+         "probe": probe, "image_size": bb.model.config.image_size, "results": {}}
   for task in tasks:
     for sensor in sensors:
       t0 = time.perf_counter()
@@ -139,14 +169,15 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
       res = {}
       for name in wanted:
         if not name.startswith("random/"):
-          res[name] = probe_features(data, feats[name], seeds)
+          res[name] = probe_features(data, feats[name], seeds, probe)
           continue
-        inits = [probe_features(data, feats[f"random@{i}/{name.split('/')[1]}"], seeds)
+        inits = [probe_features(data, feats[f"random@{i}/{name.split('/')[1]}"], seeds, probe)
                  for i in range(random_inits)]
         values = [v for r in inits for v in r["values"]]
         res[name] = {**inits[0], "mean": float(np.mean(values)), "std": float(np.std(values)),
                      "values": values, "init_means": [r["mean"] for r in inits],
-                     "weight_decays": [w for r in inits for w in r["weight_decays"]]}
+                     **({"weight_decays": [w for r in inits for w in r["weight_decays"]]}
+                        if probe == "linear" else {})}
       out["results"][f"{task}/{sensor}"] = res
       log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
           f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))
@@ -173,6 +204,9 @@ def main(argv=None) -> int:
   ap.add_argument("--seeds", type=int, default=3, help="probe seeds 0..N-1 per feature set (mean ± std)")
   ap.add_argument("--random_inits", type=int, default=1,
                   help="initialisations (seeds 0..N-1) of the random-weight architecture for random/* sets")
+  ap.add_argument("--probe", choices=("linear", "ridge"), default="linear",
+                  help="linear: the project's validated linear probe; ridge: closed-form ridge, "
+                       "lambda on the val fold (force only), to rule out the probe's optimiser")
   ap.add_argument("--sets", default="", help="comma-separated feature sets to probe (default: all of them)")
   ap.add_argument("--out", default=None, help="also write the JSON here")
   ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
@@ -182,7 +216,8 @@ def main(argv=None) -> int:
     return 0
   res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
             list(range(args.seeds)), sets=[s for s in args.sets.split(",") if s],
-            log=lambda s: print(s, file=sys.stderr, flush=True), random_inits=args.random_inits)
+            log=lambda s: print(s, file=sys.stderr, flush=True), random_inits=args.random_inits,
+            probe=args.probe)
   print(json.dumps(res, indent=1))
   if args.out:
     write_json_atomic(args.out, res)

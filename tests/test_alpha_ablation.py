@@ -73,3 +73,27 @@ def test_readouts_pool_the_same_tokens_the_probes_embed(tiny_dataset, tmp_path):
   np.testing.assert_allclose(feats["mean"], tokens.mean(1), atol=1e-5)
   np.testing.assert_allclose(feats["meanstd"], np.concatenate([tokens.mean(1), tokens.std(1)], -1), atol=1e-5)
   np.testing.assert_allclose(feats["meanmax"][:, tokens.shape[-1]:], tokens.max(1), atol=1e-5)
+
+
+def test_fit_ridge_recovers_a_linear_map_and_picks_lambda_on_val():
+  import numpy as np
+
+  rng = np.random.default_rng(0)
+  w = rng.normal(size=(6, 3))
+  f = rng.normal(size=(300, 6)) * np.array([1, 10, 0.1, 1, 5, 2]) + 3.0  # unstandardised features
+  y = f @ w + 7.0
+  pred, lam = readout.fit_ridge(f[:200], y[:200], f[200:250], y[200:250], f[250:], lambdas=(1e-6, 1e3))
+  assert lam == 1e-6  # a noise-free map: the val fold prefers no shrinkage
+  np.testing.assert_allclose(pred, y[250:], rtol=1e-4, atol=1e-4)
+  noise = rng.normal(size=(300, 3))  # targets unrelated to the features: shrink to the mean
+  _, lam = readout.fit_ridge(f[:200], noise[:200], f[200:250], noise[200:250], f[250:], lambdas=(1e-6, 1e6))
+  assert lam == 1e6
+
+
+def test_readout_ridge_probe_refuses_what_it_cannot_read(tiny_dataset, tmp_path):
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  for task, match in (("classification", "regression task"), ("force", "val fold")):  # the tiny store has none
+    with pytest.raises(ValueError, match=match):
+      readout.run(tiny_dataset, tmp_path / "bb", ["xela"], [task], [0], sets=["backbone/mean"],
+                  log=lambda s: None, probe="ridge")
