@@ -107,3 +107,18 @@ def test_a_saved_probe_result_is_recognised_after_its_json_round_trip():
   assert made_with(saved, cfg, [0, 1, 2])
   assert not made_with(saved, cfg, [0, 1])
   assert not made_with(saved, dataclasses.replace(cfg, steps=cfg.steps + 1), [0, 1, 2])
+
+
+def test_cpu_scale_pretrains_mae_and_htt_alike_but_for_the_alignment_schedule(tmp_path):
+  """HTT gets the paper's phased schedule (alignment on for most of the run), MAE none; every
+  other key, the step count included, is the same, so the two differ in the objective alone."""
+  from experiments.evaluation.reproduce.run import SCALES, pretrain_configs
+  from htt_jax.pretraining import schedules
+  cfgs = {k: v.to_dict() for k, v in pretrain_configs(SCALES["cpu"], tmp_path).items()}
+  mae, htt = cfgs["MAE"], cfgs["HTT"]
+  align_keys = {"align_weight_max", "align_hold_steps", "align_ramp_steps"}
+  assert {k for k in mae if mae[k] != htt[k]} <= align_keys
+  assert mae["align_weight_max"] == 0.0 and htt["align_weight_max"] > 0
+  alphas = [float(schedules.align_weight(t, weight_max=htt["align_weight_max"], hold_steps=htt["align_hold_steps"],
+                                         ramp_steps=htt["align_ramp_steps"])) for t in range(htt["total_steps"])]
+  assert np.mean([a > 0 for a in alphas]) > 0.9 and alphas[-1] == pytest.approx(htt["align_weight_max"])

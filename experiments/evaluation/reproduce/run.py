@@ -37,7 +37,11 @@ class Scale:
 
   Attributes:
     pretrain_config: config file for both backbones (MAE sets align_weight_max = 0).
-    pretrain_overrides: extra config overrides (dotted keys).
+    pretrain_overrides: extra config overrides (dotted keys) for both backbones.
+    htt_overrides: overrides for the HTT backbone alone (after pretrain_overrides): the cpu
+      scale gives it the paper's phased schedule, alignment ramped from step 50 over 40 % of
+      the run, where the main job's config adds alignment only in its last 200 steps; MAE, at
+      alpha = 0 throughout, has no schedule to change.
     finetune_seeds, linear_seeds: seeds per probe.
     finetune, linear: probe optimisation.
     finetune_optical: finetuning of optical sensors if it differs (their steps cost ~6x a
@@ -50,6 +54,7 @@ class Scale:
   name: str
   pretrain_config: str
   pretrain_overrides: tuple = ()
+  htt_overrides: tuple = ()
   finetune_seeds: int = 3
   linear_seeds: int = 3
   finetune: ProbeConfig = ProbeConfig()
@@ -84,6 +89,7 @@ class Scale:
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
+        htt_overrides=(("align_hold_steps", 50), ("align_ramp_steps", 600)),
         finetune_seeds=2, linear_seeds=3,
         finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
                              weight_decay=0.05, clip_norm=1.0, head="lp", augment="dihedral"),
@@ -144,19 +150,26 @@ def load_config(path: str, data_dir, overrides=()):
   return cfg
 
 
+def pretrain_configs(scale: Scale, data_dir) -> dict:
+  """{"MAE": config, "HTT": config}: the scale's pretraining config for each backbone."""
+  common = tuple(scale.pretrain_overrides)
+  return {"MAE": load_config(scale.pretrain_config, data_dir, common + (("align_weight_max", 0.0),)),
+          "HTT": load_config(scale.pretrain_config, data_dir, common + tuple(scale.htt_overrides))}
+
+
 def pretrain(scale: Scale, data_dir, out: Path, log, clock: Clock) -> dict[str, Path]:
   """MAE (alpha = 0) and HTT backbones in OUT/pretrain/{mae,htt}/backbone (skipped if present)."""
   from experiments.training import trainer
   from htt_jax.backbone import is_backbone
 
   paths = {}
-  for name, extra in (("MAE", (("align_weight_max", 0.0),)), ("HTT", ())):
+  for name, cfg in pretrain_configs(scale, data_dir).items():
     workdir = out / "pretrain" / name.lower()
     path = workdir / "backbone"
     if not is_backbone(path):
-      cfg = load_config(scale.pretrain_config, data_dir, tuple(scale.pretrain_overrides) + extra)
       log(f"== pretraining {name} ({scale.pretrain_config}, {cfg.total_steps} steps, "
-          f"align_weight_max={cfg.align_weight_max}) into {workdir}")
+          f"align_weight_max={cfg.align_weight_max} after {cfg.align_hold_steps} + "
+          f"{cfg.align_ramp_steps} ramp steps) into {workdir}")
       t = time.perf_counter()
       summary = trainer.train(cfg, workdir)
       clock.phase(f"pretrain {name}", time.perf_counter() - t)
