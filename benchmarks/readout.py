@@ -3,6 +3,7 @@ feature sets of the same windows; prints JSON.
 
   python -m benchmarks.readout --data DIR --backbone DIR [--sensors xela,gsmini]
       [--tasks classification,force] [--seeds 3] [--sets backbone/mean,random/mean] [--out F.json]
+  python -m benchmarks.readout --compare SEED0.json SEED1.json SEED2.json [--random R.json ...]
 
 Feature sets, each probed with the project's validated linear probe (`train_linear`: AdamW,
 weight decay chosen on the val fold, test fold reported; a seed sets head init and batch order):
@@ -195,6 +196,35 @@ def markdown(res: dict) -> str:
   return "\n".join(lines)
 
 
+def compare(results: list[dict], random_from: list[dict] = ()) -> str:
+  """Backbones of several pretraining seeds against random weights: for every task/sensor and
+  read-out, the mean ± std (ddof 1) over `results` (readout JSONs) of backbone/<readout>, the
+  random/<readout> mean of the first JSON of `random_from` + `results` that has it (only its
+  random/* sets are read), and the gap (positive: the backbone is better)."""
+  cells = [k for k in results[0]["results"]]
+  pools = sorted({name.split("/")[1] for r in results for row in r["results"].values() for name in row
+                  if name.startswith("backbone/")}, key=READOUTS.index)
+  lines = ["| task/sensor | read-out | backbone, mean ± std (seeds) | random | gap |", "|---|---|---|---|---|"]
+  for cell in cells:
+    for pool in pools:
+      values = [r["results"][cell][f"backbone/{pool}"]["mean"] for r in results
+                if f"backbone/{pool}" in r["results"].get(cell, {})]
+      rnd = next((r["results"][cell][f"random/{pool}"] for r in list(random_from) + results
+                  if f"random/{pool}" in r["results"].get(cell, {})), None)
+      if not values:
+        continue
+      lower = probe_metrics.HEADLINE[cell.split("/")[0]][1]
+      digits = 3 if lower else 1
+      mean, std = probe_metrics.mean_std(values)
+      if rnd is None:
+        baseline = gap = "—"
+      else:
+        baseline = f"{rnd['mean']:.{digits}f} ± {rnd.get('std', 0.0):.{digits}f}"
+        gap = f"{(rnd['mean'] - mean if lower else mean - rnd['mean']):+.{digits}f}"
+      lines.append(f"| {cell} | {pool} | {mean:.{digits}f} ± {std:.{digits}f} ({len(values)}) | {baseline} | {gap} |")
+  return "\n".join(lines)
+
+
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m benchmarks.readout", description=__doc__.split("\n\n")[0])
   ap.add_argument("--data", help="HPT store with the task splits")
@@ -210,9 +240,19 @@ def main(argv=None) -> int:
   ap.add_argument("--sets", default="", help="comma-separated feature sets to probe (default: all of them)")
   ap.add_argument("--out", default=None, help="also write the JSON here")
   ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
+  ap.add_argument("--compare", nargs="+", default=None, metavar="JSON",
+                  help="readout JSONs of backbones from several pretraining seeds: print mean ± std over "
+                       "them beside random weights (no run)")
+  ap.add_argument("--random", nargs="+", default=[], metavar="JSON",
+                  help="with --compare: readout JSONs whose random/* sets are the baseline (their "
+                       "backbone/* sets are not read)")
   args = ap.parse_args(argv)
   if args.markdown:
     print(markdown(json.loads(open(args.markdown).read())))
+    return 0
+  if args.compare:
+    print(compare([json.loads(open(p).read()) for p in args.compare],
+                  [json.loads(open(p).read()) for p in args.random]))
     return 0
   res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
             list(range(args.seeds)), sets=[s for s in args.sets.split(",") if s],

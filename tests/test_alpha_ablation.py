@@ -97,3 +97,17 @@ def test_readout_ridge_probe_refuses_what_it_cannot_read(tiny_dataset, tmp_path)
     with pytest.raises(ValueError, match=match):
       readout.run(tiny_dataset, tmp_path / "bb", ["xela"], [task], [0], sets=["backbone/mean"],
                   log=lambda s: None, probe="ridge")
+
+
+def test_readout_compare_averages_seeds_and_signs_the_gap_by_the_metric():
+  def cell(metric, value):
+    return {"metric": metric, "mean": value}
+
+  seeds = [{"results": {"classification/xela": {"backbone/mean": cell("accuracy", v)},
+                        "force/xela": {"backbone/mean": cell("mae_3d", f)}}} for v, f in ((10.0, 1.0), (14.0, 1.2))]
+  rnd = {"results": {"classification/xela": {"random/mean": cell("accuracy", 8.0),
+                                             "backbone/mean": cell("accuracy", 99.0)},  # not a seed
+                     "force/xela": {"random/mean": cell("mae_3d", 1.5)}}}
+  table = readout.compare(seeds, [rnd])
+  assert "| classification/xela | mean | 12.0 ± 2.8 (2) | 8.0 ± 0.0 | +4.0 |" in table
+  assert "| force/xela | mean | 1.100 ± 0.141 (2) | 1.500 ± 0.000 | +0.400 |" in table  # lower error: positive gap
