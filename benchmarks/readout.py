@@ -109,9 +109,9 @@ def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds, probe: s
     if "val" not in feats:
       raise ValueError(f"--probe ridge chooses lambda on the val fold; {data.sensor!r} {data.task.name} has none")
     y_pred, lam = fit_ridge(feats["train"], data.train.y, feats["val"], data.val.y, feats["test"])
-    value = probe_metrics.force_metrics(data.test.y, y_pred)[metric]
-    return {"metric": metric, "mean": float(value), "std": 0.0, "values": [float(value)],
-            "dim": int(feats["train"].shape[1]), "lambda": float(lam)}
+    every = probe_metrics.force_metrics(data.test.y, y_pred)  # per axis, shear and normal too
+    return {"metric": metric, "mean": every[metric], "std": 0.0, "values": [every[metric]],
+            "dim": int(feats["train"].shape[1]), "lambda": float(lam), "metrics": every}
   cfg = default_config("linear")
   runs = [train_linear(data, feats["train"], feats["test"], cfg, seed, feats_val=feats.get("val"))
           for seed in seeds]
@@ -178,7 +178,9 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
         res[name] = {**inits[0], "mean": float(np.mean(values)), "std": float(np.std(values)),
                      "values": values, "init_means": [r["mean"] for r in inits],
                      **({"weight_decays": [w for r in inits for w in r["weight_decays"]]}
-                        if probe == "linear" else {})}
+                        if probe == "linear" else
+                        {"metrics": {k: float(np.mean([r["metrics"][k] for r in inits]))
+                                     for k in inits[0]["metrics"]}})}
       out["results"][f"{task}/{sensor}"] = res
       log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
           f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))

@@ -111,3 +111,18 @@ def test_readout_compare_averages_seeds_and_signs_the_gap_by_the_metric():
   table = readout.compare(seeds, [rnd])
   assert "| classification/xela | mean | 12.0 ± 2.8 (2) | 8.0 ± 0.0 | +4.0 |" in table
   assert "| force/xela | mean | 1.100 ± 0.141 (2) | 1.500 ± 0.000 | +0.400 |" in table  # lower error: positive gap
+
+
+def test_ridge_probe_reports_every_force_axis():
+  from types import SimpleNamespace
+
+  import numpy as np
+
+  rng = np.random.default_rng(1)
+  folds = {k: SimpleNamespace(y=rng.normal(size=(n, 3))) for k, n in (("train", 120), ("val", 40), ("test", 40))}
+  mix = rng.normal(size=(3, 8))
+  feats = {k: f.y @ mix + 0.01 * rng.normal(size=(len(f.y), 8)) for k, f in folds.items()}  # force, linearly
+  data = SimpleNamespace(task=SimpleNamespace(name="force"), sensor="xela", **folds)
+  res = readout.probe_features(data, feats, [0], probe="ridge")
+  assert res["metric"] == "mae_3d" and res["mean"] == res["metrics"]["mae_3d"] < 0.05
+  assert {"mae_x", "mae_y", "mae_z", "mae_shear", "mae_normal"} <= set(res["metrics"])
