@@ -23,7 +23,9 @@ weight decay chosen on the val fold, test fold reported; a seed sets head init a
                         each feature varies across the window: an energy, blind to phase);
                encoder  mean over tokens of E_i(x), before the trunk;
                prenorm  mean over tokens of the last trunk block's output, before the trunk's
-                        final layer norm (which sets every token's scale to one).
+                        final layer norm (which sets every token's scale to one);
+               embed    mean over tokens of the encoder's linear patch projection alone (before
+                        its positions and blocks): what the first layer keeps linearly.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from htt_jax.encode import sensor_params, single_sensor_model
 from htt_jax.model import blocks, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
-READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm")
+READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm", "embed")
 RIDGE_LAMBDAS = tuple(10.0 ** k for k in range(-3, 6))
 
 
@@ -63,9 +65,12 @@ def _readout_fn(model: HTT, sensor: str):
     z = z.astype(jnp.float32)
     last = state["intermediates"][f"block{model.config.trunk_depth - 1}"]["__call__"][0]
     mean, mx = z.mean(1), z.max(1)
+    proj = params["encoders"][sensor]["patch_embed"]  # the linear patch projection alone
+    embed = patches.mean(1) @ proj["kernel"].astype(jnp.float32) + proj["bias"].astype(jnp.float32)
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
             "meanstd": pool_tokens(z, "meanstd"),
-            "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1)}
+            "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1),
+            "embed": embed}
   return jax.jit(fn)
 
 

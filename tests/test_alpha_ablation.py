@@ -64,6 +64,7 @@ def test_readouts_pool_the_same_tokens_the_probes_embed(tiny_dataset, tmp_path):
 
   from htt_jax.backbone import load_backbone
   from htt_jax.encode import embed_preprocessed
+  from htt_jax.model import tokenizers
   from tests.test_encode import make_backbone
   make_backbone(tiny_dataset, tmp_path / "bb")
   bb = load_backbone(tmp_path / "bb")
@@ -73,6 +74,10 @@ def test_readouts_pool_the_same_tokens_the_probes_embed(tiny_dataset, tmp_path):
   np.testing.assert_allclose(feats["mean"], tokens.mean(1), atol=1e-5)
   np.testing.assert_allclose(feats["meanstd"], np.concatenate([tokens.mean(1), tokens.std(1)], -1), atol=1e-5)
   np.testing.assert_allclose(feats["meanmax"][:, tokens.shape[-1]:], tokens.max(1), atol=1e-5)
+  proj = bb.params["encoders"]["xela"]["patch_embed"]
+  patches = np.asarray(tokenizers.patchify(bb.model.spec("xela"), x))
+  np.testing.assert_allclose(feats["embed"], patches.mean(1) @ np.asarray(proj["kernel"]) + np.asarray(proj["bias"]),
+                             rtol=1e-4, atol=1e-4)
 
 
 def test_fit_ridge_recovers_a_linear_map_and_picks_lambda_on_val():
