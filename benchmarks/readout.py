@@ -6,7 +6,8 @@ feature sets of the same windows; prints JSON.
   python -m benchmarks.readout --compare SEED0.json SEED1.json SEED2.json [--random R.json ...]
 
 Feature sets, each probed with the project's validated linear probe (`train_linear`: AdamW,
-weight decay chosen on the val fold, test fold reported; a seed sets head init and batch order):
+weight decay chosen on the val fold, test fold reported; a seed sets head init and batch order)
+or, with --probe ridge (force only), a closed-form ridge with lambda chosen on the val fold:
   raw_stored   `experiments.evaluation.raw_features.stored_features` of the stored windows (full
                resolution; `benchmarks.sim_learnability`'s baselines);
   raw_input    the same statistics of what the model is fed (resized, then un-normalised back to
@@ -208,7 +209,7 @@ def compare(results: list[dict], random_from: list[dict] = ()) -> str:
   read-out, the mean ± std (ddof 1) over `results` (readout JSONs) of backbone/<readout>, the
   random/<readout> mean of the first JSON of `random_from` + `results` that has it (only its
   random/* sets are read), and the gap (positive: the backbone is better)."""
-  cells = [k for k in results[0]["results"]]
+  cells = list(results[0]["results"])
   pools = sorted({name.split("/")[1] for r in results for row in r["results"].values() for name in row
                   if name.startswith("backbone/")}, key=READOUTS.index)
   lines = ["| task/sensor | read-out | backbone, mean ± std (seeds) | random | gap |", "|---|---|---|---|---|"]

@@ -48,7 +48,8 @@ def get_config(arg=None):
   c.mae_tube_masking = False
   # Not in the paper (0): the fraction of a taxel sensor's taxels blanked, the same ones at every
   # time, in the visible tokens of its MAE pass; the masked tokens' targets keep them all, so the
-  # encoder must infer a taxel's load from its neighbours (BUILD_NOTES issue 18).
+  # encoder must infer a taxel's load from its neighbours. Measured at 0.5 (E12, BUILD_NOTES
+  # issue 18): worse taxel features for both tasks, so it stays off.
   c.mae_taxel_drop = 0.0
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
   # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a

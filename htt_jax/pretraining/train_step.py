@@ -193,8 +193,8 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
-  mae_taxel_drop, align_weight_max,
-  align_hold_steps, align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+  mae_taxel_drop, align_weight_max, align_hold_steps, align_ramp_steps,
+  align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
   the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
