@@ -1,8 +1,10 @@
 """CPU default: the paper's design scaled to pretrain a useful backbone on 2 cores in ~10 minutes.
 
-Same sensors, pairs, D = 192 with 3 heads, mask ratios, objective, schedule shape and optimiser
-as htt_paper.py; smaller images (64 px: 2 x 16 tubelets of 16 x 16 patches = 32 optical tokens)
-and shallower stacks so a step of 64 paired samples takes well under a second. See BUILD_NOTES.md.
+Same sensors, pairs, D = 192 with 3 heads, mask ratios and optimiser as htt_paper.py; smaller
+images (64 px: 2 x 16 tubelets of 16 x 16 patches = 32 optical tokens) and shallower stacks so a
+step of 64 paired samples takes well under a second; the MAE target, learning rate and
+alignment schedule depart from the paper where issue 18 measured it pays (below). See
+BUILD_NOTES.md.
 """
 
 from experiments.configs import htt_paper
