@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import sim_learnability
 from experiments.evaluation import raw_features
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import run as probes
@@ -97,14 +98,17 @@ def fit_ridge(f_train, y_train, f_val, y_val, f_eval, lambdas=RIDGE_LAMBDAS):
   mu, sd = f_train.mean(0), f_train.std(0) + 1e-6
   z_tr, z_val, z_ev = ((np.asarray(f, np.float64) - mu) / sd for f in (f_train, f_val, f_eval))
   y_mu, y_sd = y_train.mean(0), y_train.std(0) + 1e-12
-  gram, rhs = z_tr.T @ z_tr, z_tr.T @ ((y_train - y_mu) / y_sd)
+
+  def predict(w, z):
+    return np.concatenate([z, np.ones((len(z), 1))], 1) @ w * y_sd + y_mu
+
   best = None
   for lam in lambdas:
-    w = np.linalg.solve(gram + lam * np.eye(len(gram)), rhs)
-    err = np.abs(z_val @ w * y_sd + y_mu - y_val).mean()
+    w = sim_learnability.ridge(z_tr, (y_train - y_mu) / y_sd, l2=lam)
+    err = np.abs(predict(w, z_val) - y_val).mean()
     if best is None or err < best[0]:
       best = (err, w, lam)
-  return z_ev @ best[1] * y_sd + y_mu, best[2]
+  return predict(best[1], z_ev), best[2]
 
 
 def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds, probe: str = "linear") -> dict:

@@ -45,17 +45,27 @@ def embedding_fn(model: HTT, sensor: str, pool):
   be a function of the tokens [B, N, D] run inside the jit (another pooling); compiles are
   cached on it, so pass the same (module-level) object each time.
   """
-  return _embedding_fn(single_sensor_model(model, sensor), sensor, pool if callable(pool) else bool(pool))
+  return _embedding_fn(single_sensor_model(model, sensor), sensor, _pool_fn(pool))
+
+
+def _mean_tokens(tokens_BxNxD):
+  return tokens_BxNxD.mean(axis=1)
+
+
+def _all_tokens(tokens_BxNxD):
+  return tokens_BxNxD
+
+
+def _pool_fn(pool):
+  """True: the mean over tokens; False: every token; a function of [B, N, D]: itself."""
+  return pool if callable(pool) else _mean_tokens if pool else _all_tokens
 
 
 @functools.lru_cache(maxsize=64)
-def _embedding_fn(model: HTT, sensor: str, pool):
+def _embedding_fn(model: HTT, sensor: str, pool_fn):
 
   def fn(params, x):
-    tokens = embed(model, params, sensor, x).astype(jnp.float32)
-    if callable(pool):
-      return pool(tokens)
-    return tokens.mean(axis=1) if pool else tokens
+    return pool_fn(embed(model, params, sensor, x).astype(jnp.float32))
 
   return jax.jit(fn)
 
@@ -95,7 +105,7 @@ def embed_preprocessed(model: HTT, params: dict, sensor: str, x, *, pool=True,
     out.append(np.asarray(fn(p, chunk))[:min(batch_size, len(x) - i)])
   if not out:
     tokens = np.zeros((0, model.num_tokens(sensor), model.config.dim), np.float32)
-    return np.asarray(pool(tokens) if callable(pool) else tokens.mean(1) if pool else tokens, np.float32)
+    return np.asarray(_pool_fn(pool)(tokens), np.float32)
   return np.concatenate(out)
 
 

@@ -115,13 +115,12 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
     patches[sensor] = tokenizers.patchify(spec, x)
-    keep, mask = mae_masks(model, sensor, _sensor_rng(rng, model, sensor), patches[sensor].shape[0],
-                           settings)
+    sensor_rng = _sensor_rng(rng, model, sensor)
+    keep, mask = mae_masks(model, sensor, sensor_rng, patches[sensor].shape[0], settings)
     ids[sensor] = (keep, mask)
     seen = tokenizers.gather_tokens(patches[sensor], keep)
     if settings.taxel_drop and not spec.is_optical:
-      drop_rng = jax.random.fold_in(_sensor_rng(rng, model, sensor), 1)
-      seen = tokenizers.drop_taxels(drop_rng, spec, seen, settings.taxel_drop)
+      seen = tokenizers.drop_taxels(jax.random.fold_in(sensor_rng, 1), spec, seen, settings.taxel_drop)
     visible[sensor] = model.encode_tokens(params, sensor, seen, keep)
   z_v = trunk_by_length(model, params, visible)
   out = {}
