@@ -8,9 +8,9 @@ The step (the trainer's, as `benchmarks.step` builds it) is traced for `--steps`
 thunk event carries the name of its HLO instruction; the compiled module's text maps each name
 to its opcode, its fusion kind and the JAX op_name (which holds the Flax module path and
 whether it is forward `jvp` or backward `transpose`). Time is summed by
-  category: matmul (dots and matmul fusions), attention-matmul (batched dots inside
-    dot_product_attention), gather/scatter, sort, reduce, layout (copy/transpose), elementwise
-    (loop fusions), other;
+  category: attention (every op of `blocks.attention`'s two passes: scores, softmax, mix and
+    their backward), matmul (the other dots and matmul fusions), gather/scatter, sort, reduce,
+    layout (copy/transpose), elementwise (loop fusions), other;
   module: encoders / trunk / decoders / predictors / optimizer / loss+masking;
   direction: forward / backward.
 Thunks of different threads can overlap, so "busy_s" (the sum) may exceed the wall time.
@@ -64,9 +64,10 @@ def parse_hlo(text: str) -> dict[str, dict]:
 
 def category(info: dict) -> str:
   op, name = info["opcode"], info["op_name"]
-  attention = "dot_product_attention" in name or "/attn/" in name and "einsum" in name
+  if "softmax_attention" in name:  # blocks.attention's scope: scores, softmax, mix, backward
+    return "attention"
   if op in ("dot", "convolution") or info["has_dot"]:
-    return "attention-matmul" if attention else "matmul"
+    return "matmul"
   if op in ("gather", "scatter") or {"gather", "scatter"} & set(info["inner"]):
     return "gather/scatter"
   if op == "sort":

@@ -1,7 +1,14 @@
 """Transformer blocks: pre-norm self-attention blocks and the predictor's decoder block.
 
 Matmuls run in `dtype_mm` (float32 or bfloat16) with float32 parameters; layer norms and the
-attention softmax run in float32 (`jax.nn.dot_product_attention` upcasts its logits).
+attention softmax run in float32.
+
+`attention` is softmax(q k^T / sqrt(K)) v with a hand-written backward (`jax.custom_vjp`) that
+touches the [B, H, L, S] score array as few times as the math allows: the scale is applied to q,
+the probabilities are normalised on the [B, L, H, K] output instead of on the scores, and the
+backward forms dS = P * (dP - rowsum(dO * O)) in one elementwise pass. Autodiff of
+`jax.nn.dot_product_attention` makes about twice as many passes over the scores, which at the
+paper's 392 tokens are 6x the size of the activations (measured in BUILD_NOTES.md).
 
 Parameters keep the layout of separate `nn.DenseGeneral` query / key / value projections
 ({'query': {'kernel': [D, H, K], 'bias': [H, K]}, ...}), but projections that read the same
@@ -80,8 +87,50 @@ class Attention(nn.Module):
     else:
       (q,) = project(x_BxLxD, (q_p,), self.dtype_mm)
       k, v = project(context_BxSxD, (k_p, v_p), self.dtype_mm)
-    out_BxLxHxK = jax.nn.dot_product_attention(q, k, v)
+    out_BxLxHxK = attention(q, k, v)
     return dense(self.dim, self.dtype_mm, "out", axis=(-2, -1))(out_BxLxHxK)
+
+
+_SCOPE = "softmax_attention"  # names the ops of both passes (benchmarks.step_profile's category)
+
+
+@jax.custom_vjp
+def attention(q_BxLxHxK, k_BxSxHxK, v_BxSxHxK):
+  """softmax(q k^T / sqrt(K)) v per head -> [B, L, H, K] (the function of
+  `jax.nn.dot_product_attention(q, k, v)`); scores and softmax in float32."""
+  return _attention_fwd(q_BxLxHxK, k_BxSxHxK, v_BxSxHxK)[0]
+
+
+def _attention_fwd(q, k, v):
+  with jax.named_scope(_SCOPE):
+    qs = q * np.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: L x K values, not L x S scores
+    s_BxHxLxS = jnp.einsum("blhk,bshk->bhls", qs, k, preferred_element_type=jnp.float32)
+    p = jnp.exp(s_BxHxLxS - jnp.max(s_BxHxLxS, axis=-1, keepdims=True))  # unnormalised
+    inv_sum_BxLxHx1 = 1.0 / jnp.sum(p, axis=-1).transpose(0, 2, 1)[..., None]
+    o = jnp.einsum("bhls,bshk->blhk", p.astype(v.dtype), v, preferred_element_type=jnp.float32)
+    o = (o * inv_sum_BxLxHx1).astype(q.dtype)
+  return o, (qs, k, v, p, inv_sum_BxLxHx1, o)
+
+
+def _attention_bwd(residuals, do_BxLxHxK):
+  qs, k, v, p, inv_sum, o = residuals
+  # With P = p / sum the normalised probabilities: dV = P^T dO, dP = dO V^T, and the softmax
+  # backward dS = P * (dP - rowsum(dO * O)); the 1/sum is folded into dO and into that pass.
+  with jax.named_scope(_SCOPE):
+    do_scaled = (do_BxLxHxK.astype(jnp.float32) * inv_sum).astype(v.dtype)
+    dv = jnp.einsum("bhls,blhk->bshk", p.astype(v.dtype), do_scaled,
+                    preferred_element_type=jnp.float32).astype(v.dtype)
+    dp = jnp.einsum("blhk,bshk->bhls", do_BxLxHxK, v, preferred_element_type=jnp.float32)
+    row = jnp.sum(do_BxLxHxK.astype(jnp.float32) * o.astype(jnp.float32), axis=-1)  # B, L, H
+    ds = p * (dp - row.transpose(0, 2, 1)[..., None]) * inv_sum.transpose(0, 2, 1, 3)
+    ds = ds.astype(k.dtype)
+    dq = jnp.einsum("bhls,bshk->blhk", ds, k, preferred_element_type=jnp.float32)
+    dq = (dq * (qs.shape[-1] ** -0.5)).astype(qs.dtype)
+    dk = jnp.einsum("bhls,blhk->bshk", ds, qs, preferred_element_type=jnp.float32).astype(k.dtype)
+  return dq, dk, dv
+
+
+attention.defvjp(_attention_fwd, _attention_bwd)
 
 
 def gelu(x):
