@@ -1,11 +1,14 @@
 """`blocks.attention` (hand-written backward) is the function of `jax.nn.dot_product_attention`,
 values and gradients, for self- and cross-attention shapes, float32 and bfloat16."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks import step_profile
 from htt_jax.model import blocks
 
 
@@ -72,10 +75,6 @@ def test_each_query_attends_only_over_its_own_sample_and_head():
 
 
 def test_the_profile_finds_both_passes_of_attention_by_their_scope():
-  import re
-
-  from benchmarks import step_profile
-
   block, x = blocks.Block(48, 3), jnp.ones((2, 7, 48))
   params = block.init(jax.random.key(0), x)
   grad = jax.jit(jax.grad(lambda p, x: jnp.sum(block.apply(p, x) ** 2)))
