@@ -63,8 +63,10 @@ def parse_hlo(text: str) -> dict[str, dict]:
 
 
 def category(info: dict) -> str:
+  from htt_jax.model.blocks import ATTENTION_SCOPE  # here: jax is imported after the allocator
+
   op, name = info["opcode"], info["op_name"]
-  if "softmax_attention" in name:  # blocks.attention's scope: scores, softmax, mix, backward
+  if ATTENTION_SCOPE in name:  # blocks.attention's ops: scores, softmax, mix, backward
     return "attention"
   if op in ("dot", "convolution") or info["has_dot"]:
     return "matmul"

@@ -79,7 +79,7 @@ def test_the_profile_finds_both_passes_of_attention_by_their_scope():
   params = block.init(jax.random.key(0), x)
   grad = jax.jit(jax.grad(lambda p, x: jnp.sum(block.apply(p, x) ** 2)))
   names = set(re.findall(r'op_name="([^"]*)"', grad.lower(params, x).compile().as_text()))
-  scoped = {n for n in names if "softmax_attention" in n}
+  scoped = {n for n in names if blocks.ATTENTION_SCOPE in n}
   assert {step_profile.direction(n) for n in scoped} == {"forward", "backward"}
   assert any("exp" in n for n in scoped) and any("dot_general" in n for n in scoped)
   for n in scoped:

@@ -4,11 +4,11 @@ Matmuls run in `dtype_mm` (float32 or bfloat16) with float32 parameters; layer n
 attention softmax run in float32.
 
 `attention` is softmax(q k^T / sqrt(K)) v with a hand-written backward (`jax.custom_vjp`) that
-touches the [B, H, L, S] score array as few times as the math allows: the scale is applied to q,
-the probabilities are normalised on the [B, L, H, K] output instead of on the scores, and the
-backward forms dS = P * (dP - rowsum(dO * O)) in one elementwise pass. Autodiff of
-`jax.nn.dot_product_attention` makes about twice as many passes over the scores, which at the
-paper's 392 tokens are 6x the size of the activations (measured in BUILD_NOTES.md).
+makes fewer passes over the [B, H, L, S] scores than autodiff of `jax.nn.dot_product_attention`:
+the scale is applied to q, the probabilities are normalised on the [B, L, H, K] output instead of
+on the scores, and the backward forms dS = P * (dP - rowsum(dO * O)) in one elementwise pass. At
+the paper's 392 tokens the scores are 6x the size of the activations; the step's speed-up is
+measured in BUILD_NOTES.md.
 
 Parameters keep the layout of separate `nn.DenseGeneral` query / key / value projections
 ({'query': {'kernel': [D, H, K], 'bias': [H, K]}, ...}), but projections that read the same
@@ -91,7 +91,11 @@ class Attention(nn.Module):
     return dense(self.dim, self.dtype_mm, "out", axis=(-2, -1))(out_BxLxHxK)
 
 
-_SCOPE = "softmax_attention"  # names the ops of both passes (benchmarks.step_profile's category)
+ATTENTION_SCOPE = "softmax_attention"  # names the ops of both passes (benchmarks.step_profile)
+
+
+def _scale(head_dim: int) -> float:
+  return head_dim ** -0.5
 
 
 @jax.custom_vjp
@@ -102,8 +106,8 @@ def attention(q_BxLxHxK, k_BxSxHxK, v_BxSxHxK):
 
 
 def _attention_fwd(q, k, v):
-  with jax.named_scope(_SCOPE):
-    qs = q * np.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: L x K values, not L x S scores
+  with jax.named_scope(ATTENTION_SCOPE):
+    qs = q * np.asarray(_scale(q.shape[-1]), q.dtype)  # on q: L x K values, not L x S scores
     s_BxHxLxS = jnp.einsum("blhk,bshk->bhls", qs, k, preferred_element_type=jnp.float32)
     p = jnp.exp(s_BxHxLxS - jnp.max(s_BxHxLxS, axis=-1, keepdims=True))  # unnormalised
     inv_sum_BxLxHx1 = 1.0 / jnp.sum(p, axis=-1).transpose(0, 2, 1)[..., None]
@@ -116,7 +120,7 @@ def _attention_bwd(residuals, do_BxLxHxK):
   qs, k, v, p, inv_sum, o = residuals
   # With P = p / sum the normalised probabilities: dV = P^T dO, dP = dO V^T, and the softmax
   # backward dS = P * (dP - rowsum(dO * O)); the 1/sum is folded into dO and into that pass.
-  with jax.named_scope(_SCOPE):
+  with jax.named_scope(ATTENTION_SCOPE):
     do_scaled = (do_BxLxHxK.astype(jnp.float32) * inv_sum).astype(v.dtype)
     dv = jnp.einsum("bhls,blhk->bshk", p.astype(v.dtype), do_scaled,
                     preferred_element_type=jnp.float32).astype(v.dtype)
@@ -125,7 +129,7 @@ def _attention_bwd(residuals, do_BxLxHxK):
     ds = p * (dp - row.transpose(0, 2, 1)[..., None]) * inv_sum.transpose(0, 2, 1, 3)
     ds = ds.astype(k.dtype)
     dq = jnp.einsum("bhls,bshk->blhk", ds, k, preferred_element_type=jnp.float32)
-    dq = (dq * (qs.shape[-1] ** -0.5)).astype(qs.dtype)
+    dq = (dq * _scale(qs.shape[-1])).astype(qs.dtype)
     dk = jnp.einsum("bhls,blhk->bshk", ds, qs, preferred_element_type=jnp.float32).astype(k.dtype)
   return dq, dk, dv
 
