@@ -122,3 +122,21 @@ def test_cpu_scale_pretrains_mae_and_htt_alike_but_for_the_alignment_schedule(tm
   alphas = [float(schedules.align_weight(t, weight_max=htt["align_weight_max"], hold_steps=htt["align_hold_steps"],
                                          ramp_steps=htt["align_ramp_steps"])) for t in range(htt["total_steps"])]
   assert np.mean([a > 0 for a in alphas]) > 0.9 and alphas[-1] == pytest.approx(htt["align_weight_max"])
+
+
+def test_task_steps_give_one_task_its_own_finetuning_budget():
+  """The cpu scale finetunes classification for longer than force and slip, on both families,
+  with the warm-up at the same fraction; linear probes and the other tasks are unchanged."""
+  import dataclasses
+
+  from experiments.evaluation.reproduce.run import SCALES
+  scale = SCALES["cpu"]
+  (task, taxel_steps, optical_steps), = scale.task_steps
+  for optical, base, steps in ((False, scale.finetune, taxel_steps),
+                               (True, scale.finetune_optical, optical_steps)):
+    cfg = scale.probe_config("finetune", optical, task)
+    assert cfg.steps == steps > base.steps
+    assert cfg.warmup_steps / cfg.steps == pytest.approx(base.warmup_steps / base.steps)
+    assert dataclasses.replace(cfg, steps=base.steps, warmup_steps=base.warmup_steps) == base
+    assert scale.probe_config("finetune", optical, "force") == base
+  assert scale.probe_config("linear", True, task) == scale.linear

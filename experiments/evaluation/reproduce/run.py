@@ -46,6 +46,8 @@ class Scale:
     finetune, linear: probe optimisation.
     finetune_optical: finetuning of optical sensors if it differs (their steps cost ~6x a
       taxel step on a CPU); every method of a sensor gets the same budget.
+    task_steps: ((task, taxel steps, optical steps), ...): a task finetuned for other step
+      counts than `finetune` / `finetune_optical` say (warm-up kept at the same fraction).
     adapt: adaptation of the unseen sensor's encoder.
     unseen_sensor, zero_shot_from: the held-out sensor and the encoder it borrows zero-shot.
     unseen_episodes_per_object: its simulated classification grasps per object (None: preset's).
@@ -67,25 +69,33 @@ class Scale:
   zero_shot_from: str = "gsmini"
   unseen_episodes_per_object: int | None = None
   unseen_finetune_tasks: tuple = TASKS
+  task_steps: tuple = ()
 
-  def probe_config(self, mode: str, optical: bool) -> ProbeConfig:
+  def probe_config(self, mode: str, optical: bool, task: str | None = None) -> ProbeConfig:
     if mode == "linear":
       return self.linear
-    return self.finetune_optical if optical and self.finetune_optical is not None else self.finetune
+    cfg = self.finetune_optical if optical and self.finetune_optical is not None else self.finetune
+    for name, taxel_steps, optical_steps in self.task_steps:
+      if name == task:
+        steps = optical_steps if optical else taxel_steps
+        cfg = dataclasses.replace(cfg, steps=steps, warmup_steps=round(cfg.warmup_steps * steps / cfg.steps))
+    return cfg
 
 
-# CPU budget (2 idle cores, ~1 h in all; measured figures in BUILD_NOTES): pretraining 2 x 1000
-# steps of htt_cpu (~2 x 8 min); finetuning is the expensive part: an optical step of 16 windows
-# (32 tokens each) is ~0.3 s, a taxel step ~0.04 s. So finetuning gets 2 seeds x 80 steps x 16
-# windows for optical sensors (~0.85 epoch of the classification train fold, ~2.3 of force/slip)
-# and 2 x 200 x 16 for taxel ones. So few steps cannot train an MLP head from zero, so the CPU
-# scale finetunes LP-FT style: the head is the seed's linear probe (on the backbone's features,
-# random ones for Scratch), then E_i + T + head train jointly. The linear probes on cached
-# features are cheap and get 3 seeds. The unseen sensor is finetuned on classification only
-# (linear probes on all three tasks). Classification and slip windows are finetuned under random
-# flips and quarter turns (`augment="dihedral"`, taxel grids with their vectors): at 1,000 steps
-# +9.5 points for Scratch and +14.7 for a pretrained backbone on 9DTact, +4.6 for Scratch on
-# Xela (BUILD_NOTES, issue 18).
+# CPU budget (2 idle cores, ~90 min in all; measured figures in BUILD_NOTES): pretraining MAE
+# and HTT with htt_cpu's 1,500 steps (~8 and ~19 min: HTT's alignment passes make its steps ~2.6x
+# dearer); finetuning is the other expensive part: an optical step of 16 windows (32 tokens
+# each) is ~0.3 s, a taxel step ~0.04 s. So force and slip are finetuned for 2 seeds x 80 steps
+# x 16 windows on optical sensors and 2 x 200 x 16 on taxel ones, and classification, where
+# steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
+# for 240 and 600. So few steps cannot train an MLP head from zero, so the CPU scale finetunes
+# LP-FT style: the head is the seed's linear probe (on the backbone's features, random ones for
+# Scratch), then E_i + T + head train jointly. The linear probes on cached features are cheap
+# and get 3 seeds. The unseen sensor is finetuned on classification only (linear probes on all
+# three tasks). Classification and slip windows are finetuned under random flips and quarter
+# turns (`augment="dihedral"`, taxel grids with their vectors): at 1,000 steps +9.5 points for
+# Scratch and +14.7 for a pretrained backbone on 9DTact, +4.6 for Scratch on Xela (BUILD_NOTES,
+# issue 18).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
@@ -97,6 +107,7 @@ SCALES = {
                                      warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp",
                                      augment="dihedral"),
         unseen_finetune_tasks=("classification",),
+        task_steps=(("classification", 600, 240),),
         adapt=AdaptConfig(steps=300, batch_size=32, lr=5e-4, warmup_steps=30),
         unseen_episodes_per_object=None),
     # Smoke test of the whole machinery in minutes (numbers mean nothing).
@@ -210,7 +221,7 @@ class ProbeRunner:
     path = _result_path(self.out, mode, method.name, sensor, task)
     self.done += 1
     optical = method.model is not None and method.model.spec(sensor).is_optical
-    cfg = self.scale.probe_config(mode, optical)
+    cfg = self.scale.probe_config(mode, optical, task)
     result = json.loads(path.read_text()) if path.is_file() else None
     if result is not None and not made_with(result, cfg, self.seeds(mode)):
       self.log(f"  {path}: made with another probe configuration; running it again")
@@ -350,10 +361,11 @@ def reproduce(data_dir, out_dir, scale_name: str = "cpu", *, sensors=SENSORS, ta
   clock = Clock()
   n_unseen = 3 * (len(tasks) + len([t for t in tasks if t in scale.unseen_finetune_tasks]))
   n_probe = len(sensors) * len(tasks) * (len(METHODS) * 2 + 1) + (n_unseen if unseen else 0)
-  opt = scale.probe_config("finetune", True)
+  steps = ", ".join(f"{t} {scale.probe_config('finetune', True, t).steps} (optical) / "
+                    f"{scale.probe_config('finetune', False, t).steps} (taxel)" for t in tasks)
   log(f"reproduce --scale {scale.name}: pretrain MAE + HTT, then {n_probe} probes (finetune "
-      f"{scale.finetune_seeds} seeds x {opt.steps} (optical) / {scale.finetune.steps} (taxel) steps "
-      f"x {scale.finetune.batch_size}; linear {scale.linear_seeds} seeds) into {out}")
+      f"{scale.finetune_seeds} seeds x {steps} steps x {scale.finetune.batch_size}; linear "
+      f"{scale.linear_seeds} seeds) into {out}")
   paths = dict(backbone_dirs or {})
   if len(paths) < 2:
     paths = {**pretrain(scale, data_dir, out, log, clock), **paths}

@@ -146,7 +146,10 @@ def all_tables(results, sensors, meta) -> str:
       f"Finetune (the paper's protocol: E_i + T + head trained jointly; head "
       f"{_head_text(ft['head'])}): {scale['finetune_seeds']} seeds x {ft['steps']} steps x "
       f"{ft['batch_size']} windows at lr {ft['lr']:g} for taxel sensors, {fto['steps']} x "
-      f"{fto['batch_size']} at lr {fto['lr']:g} for optical ones. Linear probe (frozen "
+      f"{fto['batch_size']} at lr {fto['lr']:g} for optical ones"
+      + "".join(f"; {task} {taxel} (taxel) / {optical} (optical) steps"
+                for task, taxel, optical in scale.get("task_steps") or ())
+      + f". Linear probe (frozen "
       f"backbone, standardised mean-pooled tokens): {scale['linear_seeds']} seeds x {lin['steps']} "
       f"steps x {lin['batch_size']}; Raw-signal statistics = the same linear probe on pose-invariant "
       f"statistics of the stored windows (`experiments.evaluation.raw_features`). "
