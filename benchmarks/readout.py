@@ -76,23 +76,32 @@ def _readout_fn(model: HTT, sensor: str):
   return jax.jit(fn)
 
 
-def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
-  """{readout: [n, F]} for model-ready windows x (padded to whole batches: one compile)."""
-  fn, p = _readout_fn(single_sensor_model(model, sensor), sensor), sensor_params(params, sensor)
+def batched(fn, params, x: np.ndarray, batch: int) -> dict[str, np.ndarray]:
+  """fn(params, x_batch) -> {name: [b, F]} over all of x, padded to whole batches (one compile)."""
   parts = []
   for i in range(0, len(x), batch):
     chunk = x[i:i + batch]
     pad = batch - len(chunk)
     if pad:
       chunk = np.concatenate([chunk, np.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
-    out = jax.device_get(fn(p, chunk))
+    out = jax.device_get(fn(params, chunk))
     parts.append({k: v[:batch - pad] for k, v in out.items()})
-  return {k: np.concatenate([part[k] for part in parts]) for k in READOUTS}
+  return {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
 
 
-def fit_ridge(f_train, y_train, f_val, y_val, f_eval, lambdas=RIDGE_LAMBDAS):
+def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
+  """{readout: [n, F]} for model-ready windows x."""
+  return batched(_readout_fn(single_sensor_model(model, sensor), sensor), sensor_params(params, sensor), x, batch)
+
+
+def _mean_abs_error(pred, y):
+  return np.abs(pred - y).mean()
+
+
+def fit_ridge(f_train, y_train, f_val, y_val, f_eval, lambdas=RIDGE_LAMBDAS, val_error=_mean_abs_error):
   """Closed-form ridge on features standardised with the training fold's statistics, targets
-  standardised per axis, lambda chosen by the val fold's mean absolute error.
+  standardised per axis, lambda chosen by `val_error(predictions, y_val)` on the val fold (mean
+  absolute error unless given).
 
   Returns (predictions for f_eval, lambda)."""
   mu, sd = f_train.mean(0), f_train.std(0) + 1e-6
@@ -105,10 +114,19 @@ def fit_ridge(f_train, y_train, f_val, y_val, f_eval, lambdas=RIDGE_LAMBDAS):
   best = None
   for lam in lambdas:
     w = sim_learnability.ridge(z_tr, (y_train - y_mu) / y_sd, l2=lam)
-    err = np.abs(predict(w, z_val) - y_val).mean()
+    err = val_error(predict(w, z_val), y_val)
     if best is None or err < best[0]:
       best = (err, w, lam)
   return predict(best[1], z_ev), best[2]
+
+
+def ridge_classify(f_train, y_train, f_val, y_val, f_eval, n_classes: int, lambdas=RIDGE_LAMBDAS):
+  """A ridge classifier: `fit_ridge` on one-hot labels, lambda by val top-1 error; returns
+  (predicted classes for f_eval, lambda). Deterministic, for screening many feature sets fast."""
+  onehot = np.eye(n_classes)
+  pred, lam = fit_ridge(f_train, onehot[y_train], f_val, onehot[y_val], f_eval, lambdas,
+                        val_error=lambda p, y: np.mean(p.argmax(1) != y.argmax(1)))
+  return pred.argmax(1), lam
 
 
 def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds, probe: str = "linear") -> dict:

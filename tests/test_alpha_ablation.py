@@ -131,3 +131,36 @@ def test_ridge_probe_reports_every_force_axis():
   res = readout.probe_features(data, feats, [0], probe="ridge")
   assert res["metric"] == "mae_3d" and res["mean"] == res["metrics"]["mae_3d"] < 0.05
   assert {"mae_x", "mae_y", "mae_z", "mae_shear", "mae_normal"} <= set(res["metrics"])
+
+
+def test_depth_features_end_where_the_readouts_do(tiny_dataset, tmp_path):
+  """readout_depth's first, encoder, last-block and final depths are readout's embed, encoder,
+  prenorm and mean read-outs of the same windows; meanstd appends the std over tokens."""
+  import numpy as np
+
+  from benchmarks import readout_depth
+  from htt_jax.backbone import load_backbone
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  bb = load_backbone(tmp_path / "bb")
+  x = np.random.default_rng(0).normal(size=(3,) + bb.model.window_shape("xela")).astype(np.float32)
+  depth = readout_depth.depth_features(bb.model, bb.params, "xela", x, batch=2)
+  ref = readout.readouts(bb.model, bb.params, "xela", x, batch=2)
+  last = f"t{bb.model.config.trunk_depth - 1}"
+  for d, r in (("embed", "embed"), ("enc", "encoder"), (last, "prenorm"), ("final", "mean")):
+    np.testing.assert_allclose(depth[f"{d}/mean"], ref[r], rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(depth["final/meanstd"], ref["meanstd"], rtol=1e-4, atol=1e-4)
+  assert {f"t{i}/mean" for i in range(bb.model.config.trunk_depth)} <= set(depth)
+
+
+def test_ridge_classify_separates_separable_classes_and_picks_lambda_on_val():
+  import numpy as np
+
+  rng = np.random.default_rng(0)
+  y = rng.integers(0, 4, size=400)
+  f = np.eye(4)[y] @ rng.normal(size=(4, 10)) * 3 + 0.1 * rng.normal(size=(400, 10))
+  pred, lam = readout.ridge_classify(f[:250], y[:250], f[250:300], y[250:300], f[300:], 4)
+  assert (pred == y[300:]).all() and lam in readout.RIDGE_LAMBDAS
+  noise = rng.integers(0, 4, size=400)  # labels unrelated to the features: no fit beats chance much
+  pred, _ = readout.ridge_classify(f[:250], noise[:250], f[250:300], noise[250:300], f[300:], 4)
+  assert np.mean(pred == noise[300:]) < 0.45
