@@ -82,7 +82,7 @@ class Scale:
     return cfg
 
 
-# CPU budget (2 idle cores, ~90 min in all; measured figures in BUILD_NOTES): pretraining MAE
+# CPU budget (2 idle cores, 56 min in all in session 14; figures in BUILD_NOTES): pretraining MAE
 # and HTT with htt_cpu's 1,500 steps (~8 and ~19 min: HTT's alignment passes make its steps ~2.6x
 # dearer); finetuning is the other expensive part: an optical step of 16 windows (32 tokens
 # each) is ~0.3 s, a taxel step ~0.04 s. So force and slip are finetuned for 2 seeds x 80 steps
