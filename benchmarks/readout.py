@@ -57,22 +57,31 @@ READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm", "embed")
 RIDGE_LAMBDAS = tuple(10.0 ** k for k in range(-3, 6))
 
 
+def depth_tokens(model: HTT, params, sensor: str, x) -> dict:
+  """Float32 tokens [B, N, D] of one sensor's windows at every depth (traceable): `embed` (the
+  encoder's linear patch projection alone, before its positions and blocks), `enc` (the encoder's
+  output), `t0` .. `t{trunk_depth-1}` (each trunk block's output) and `final` (after the trunk's
+  layer norm)."""
+  patches = tokenizers.patchify(model.spec(sensor), x)
+  enc = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
+  final, state = model.trunk_module().apply(
+      {"params": params["trunk"]}, enc, capture_intermediates=lambda mdl, _: isinstance(mdl, blocks.Block))
+  proj = params["encoders"][sensor]["patch_embed"]
+  tokens = {"embed": patches @ proj["kernel"] + proj["bias"], "enc": enc}
+  tokens |= {f"t{i}": state["intermediates"][f"block{i}"]["__call__"][0] for i in range(model.config.trunk_depth)}
+  tokens["final"] = final
+  return {k: t.astype(jnp.float32) for k, t in tokens.items()}
+
+
 @functools.lru_cache(maxsize=8)
 def _readout_fn(model: HTT, sensor: str):
   def fn(params, x):
-    patches = tokenizers.patchify(model.spec(sensor), x)
-    enc = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
-    z, state = model.trunk_module().apply(
-        {"params": params["trunk"]}, enc, capture_intermediates=lambda mdl, _: isinstance(mdl, blocks.Block))
-    z = z.astype(jnp.float32)
-    last = state["intermediates"][f"block{model.config.trunk_depth - 1}"]["__call__"][0]
+    t = depth_tokens(model, params, sensor, x)
+    z = t["final"]
     mean, mx = z.mean(1), z.max(1)
-    proj = params["encoders"][sensor]["patch_embed"]  # the linear patch projection alone
-    embed = patches.mean(1) @ proj["kernel"].astype(jnp.float32) + proj["bias"].astype(jnp.float32)
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
-            "meanstd": pool_tokens(z, "meanstd"),
-            "encoder": enc.astype(jnp.float32).mean(1), "prenorm": last.astype(jnp.float32).mean(1),
-            "embed": embed}
+            "meanstd": pool_tokens(z, "meanstd"), "encoder": t["enc"].mean(1),
+            "prenorm": t[f"t{model.config.trunk_depth - 1}"].mean(1), "embed": t["embed"].mean(1)}
   return jax.jit(fn)
 
 

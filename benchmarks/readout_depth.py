@@ -4,9 +4,10 @@ pretrained backbones beside random weights; prints JSON.
   python -m benchmarks.readout_depth --data DIR --backbones DIR [DIR ...] [--random_inits 3]
       [--sensors xela,gsmini] [--tasks classification,force] [--out F.json]
 
-Depths: `embed` (the encoder's linear patch projection alone), `enc` (the encoder's output),
-`t0` .. `t{depth-1}` (each trunk block's output) and `final` (after the trunk's layer norm: what
-the probes read); each pooled over tokens as `mean` and `meanstd` (mean and standard deviation).
+Depths (`benchmarks.readout.depth_tokens`): `embed` (the encoder's linear patch projection
+alone), `enc` (the encoder's output), `t0` .. `t{depth-1}` (each trunk block's output) and
+`final` (after the trunk's layer norm: what the probes read); each pooled over tokens as `mean`
+and `meanstd` (mean and standard deviation).
 Probes: a ridge on standardised features with lambda chosen on the val fold, regression for
 force (3-D MAE, N), one-hot for classification (top-1 %). Deterministic and fast, so dozens of
 feature sets can be screened; `benchmarks.readout` runs the project's validated linear probe.
@@ -21,39 +22,26 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.readout import batched, fit_ridge, ridge_classify
+from benchmarks.readout import batched, depth_tokens, fit_ridge, ridge_classify
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import run as probes
 from experiments.evaluation.probe.data import load_task
+from experiments.evaluation.probe.train import pool_tokens
 from experiments.runtime.files import write_json_atomic
 from htt_jax.backbone import load_backbone
 from htt_jax.encode import sensor_params, single_sensor_model
-from htt_jax.model import blocks, tokenizers
-from htt_jax.model.htt import HTT, all_ids
-
-POOLS = ("mean", "meanstd")
+from htt_jax.model.htt import HTT
 
 
 @functools.lru_cache(maxsize=8)
 def _depth_fn(model: HTT, sensor: str):
   def fn(params, x):
-    patches = tokenizers.patchify(model.spec(sensor), x)
-    enc = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
-    final, state = model.trunk_module().apply(
-        {"params": params["trunk"]}, enc, capture_intermediates=lambda mdl, _: isinstance(mdl, blocks.Block))
-    proj = params["encoders"][sensor]["patch_embed"]
-    tokens = {"embed": patches @ proj["kernel"] + proj["bias"], "enc": enc}
-    tokens |= {f"t{i}": state["intermediates"][f"block{i}"]["__call__"][0]
-               for i in range(model.config.trunk_depth)}
-    tokens["final"] = final
     out = {}
-    for depth, t in tokens.items():
-      t = t.astype(jnp.float32)
+    for depth, t in depth_tokens(model, params, sensor, x).items():
       out[f"{depth}/mean"] = t.mean(1)
-      out[f"{depth}/meanstd"] = jnp.concatenate([t.mean(1), t.std(1)], -1)
+      out[f"{depth}/meanstd"] = pool_tokens(t, "meanstd")
     return out
   return jax.jit(fn)
 
