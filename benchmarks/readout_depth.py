@@ -27,8 +27,8 @@ import numpy as np
 from benchmarks.readout import batched, depth_tokens, fit_ridge, ridge_classify
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import run as probes
-from experiments.evaluation.probe.data import load_task
 from experiments.evaluation.probe.train import pool_tokens
+from experiments.evaluation.reproduce.run import TaskCache
 from experiments.runtime.files import write_json_atomic
 from htt_jax.backbone import load_backbone
 from htt_jax.encode import sensor_params, single_sensor_model
@@ -74,8 +74,9 @@ def run(data_dir, backbone_dirs, sensors, tasks, random_inits: int = 3, log=prin
     for task in tasks:
       t0 = time.perf_counter()
       cell = out["results"].setdefault(f"{task}/{sensor}", {})
+      cache = TaskCache(data_dir, task, sensor, ref.model.config.image_size, log)  # read once per normalisation
       for name, model, params, stats in nets:
-        data = load_task(data_dir, task, sensor, image_size=model.config.image_size, norm_stats=stats)
+        data = cache.get(stats)
         if data.val is None:
           raise ValueError(f"{task}/{sensor}: the ridge picks lambda on the val fold, and {data_dir} has none")
         feats = {k: depth_features(model, params, sensor, getattr(data, k).x) for k in ("train", "val", "test")}
