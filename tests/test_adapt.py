@@ -61,3 +61,25 @@ def test_zero_shot_reuses_an_encoder_and_refuses_an_incompatible_one(tiny_datase
   np.testing.assert_array_equal(zs.norm_stats["gelsight"][1], zs.norm_stats["gsmini"][1])
   with pytest.raises(ValueError, match="cannot use the encoder of 'xela'"):
     adapt.zero_shot(load_backbone(base_path), zs.model.spec("gelsight"), "xela")
+
+
+def test_a_backbone_pretrained_with_summary_heads_adapts_without_them():
+  import dataclasses
+
+  import jax.numpy as jnp
+
+  from experiments.configs import htt_tiny
+  from htt_jax.model.htt import HTT, ModelConfig
+  from htt_jax.pretraining.train_step import mae_losses
+  from htt_jax.sensors import get
+  cfg = htt_tiny.get_config()
+  pretrained = HTT.create(dataclasses.replace(ModelConfig.from_config(cfg.model), summary_heads=True),
+                          cfg.sensors, cfg.pairs)
+  model = adapt.with_sensor(pretrained, get("gelsight"))
+  assert not model.config.summary_heads and dataclasses.replace(model.config, summary_heads=True) == pretrained.config
+  params = dict(pretrained.init(jax.random.key(0), with_heads=False))
+  encoder, decoder = adapt.init_new_sensor(model, "gelsight", jax.random.key(1))
+  params["encoders"] = dict(params["encoders"], gelsight=encoder)
+  params["decoders"] = {"gelsight": decoder}
+  x = jnp.zeros((2,) + model.window_shape("gelsight"), jnp.float32)
+  assert np.isfinite(float(mae_losses(model, params, {"gelsight": x}, jax.random.key(2))["gelsight"]))

@@ -93,6 +93,8 @@ IMPOSSIBLE = {
     "data.worker_count": [-1],
     "data.prefetch": [-1],
     "data.stream_cache_mib": [-1, 1.5],
+    "data.augment": ["mixup", ""],
+    "mae_spectral_weight": [-1.0, math.nan],
     "data.preset": ["huge"],  # data.root is empty in the tiny config: the preset is used
     "sensors": [["xela", "nope", "tac02", "gsmini"], [], ["xela", "xela", "tac02", "gsmini"]],
     "pairs": [[], [["xela", "xela"]], [["xela", "nope"]], [["xela", "dtact9", "gsmini"]],
@@ -124,12 +126,13 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   from experiments.training.trainer import read_workdir_config
   saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
   del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
-  del saved["mae_taxel_drop"]
+  del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   cfg = read_workdir_config(tmp_path)
   validate(cfg, num_devices=1, process_count=1)
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
   assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0} and cfg.mae_taxel_drop == 0.0
+  assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none"
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 
 

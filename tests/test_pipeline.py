@@ -1,5 +1,6 @@
 """Grain pipeline: content, pairing, epochs, determinism, exact resume, process sharding, probes."""
 
+import dataclasses
 import itertools
 import json
 
@@ -153,6 +154,35 @@ def test_augment_hook_is_applied_per_sample_and_reproducible(root):
   delta = a[0]["xela+dtact9"]["xela"] - plain["xela+dtact9"]["xela"]
   assert 0.8 < delta.std() < 1.2
   assert not np.allclose(delta[0], delta[1])  # each sample draws its own noise
+
+
+def test_paired_dihedral_turns_both_sensors_of_a_sample_by_the_same_symmetry(root):
+  from data_pipelines import augment
+  from experiments.configs import htt_tiny
+  from experiments.training import trainer
+  ds = hpt_store.open_dataset(root)
+  used = [s for pair in F.PAIRS for s in pair]
+  aug = augment.PairedDihedral({s: ds.sensor_specs[s] for s in used}, {s: ds.norm_stats[s] for s in used})
+  plain = next(iter(_pretrain(root, seed=3)))
+  turned = next(iter(_pretrain(root, seed=3, augment=aug)))
+  cfg = htt_tiny.get_config()
+  cfg.pairs = [list(p) for p in F.PAIRS]
+  assert trainer.pretrain_augment(cfg, ds) is None  # the paper's "none"
+  cfg.data.augment = "dihedral"
+  assert _equal(next(iter(_pretrain(root, seed=3, augment=trainer.pretrain_augment(cfg, ds)))), turned)
+  seen = set()
+  for (taxel, optical), name in zip(F.PAIRS, PAIR_NAMES):
+    grid, stats = augment.TAXEL_GRIDS[taxel], ds.norm_stats[taxel]
+    for i in range(len(plain[name][optical])):
+      ks = [k for k in range(8) if np.array_equal(augment.turn(plain[name][optical][i], k), turned[name][optical][i])]
+      kt = [k for k in range(8) if np.allclose(augment.turn_taxels(plain[name][taxel][i], k, grid, stats),
+                                               turned[name][taxel][i], atol=1e-4)]
+      assert len(ks) == 1 and ks == kt, (name, i, ks, kt)
+      seen.add(ks[0])
+  assert len(seen) > 1  # the symmetry is drawn per sample
+  with pytest.raises(ValueError, match="square grid"):
+    augment.PairedDihedral({"strip": dataclasses.replace(sensors.get("xela"), name="strip")},
+                           {"strip": ds.norm_stats["xela"]})
 
 
 def test_task_dataset_one_pass_covers_every_window_once_with_labels(root):

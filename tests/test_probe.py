@@ -158,7 +158,7 @@ def _symmetries(v):
 
 
 def test_dihedral_shows_each_window_under_one_of_the_eight_symmetries():
-  from experiments.evaluation.probe.train import dihedral
+  from data_pipelines.augment import dihedral
   rng = np.random.default_rng(0)
   x = rng.normal(size=(64, 2, 4, 4, 3)).astype(np.float32)
   out = dihedral(x, np.random.default_rng(1))
@@ -202,7 +202,7 @@ def test_augment_transforms_optical_label_invariant_windows_only(tiny_dataset):
 def test_taxel_dihedral_turns_the_grid_and_each_taxels_vector_together():
   """A field pulled towards a point p (normal load peaked at p, each taxel's (x, y) pointing at
   p) must map to the same field about g(p) for g one of the square's 8 symmetries."""
-  from experiments.evaluation.probe.train import taxel_dihedral
+  from data_pipelines.augment import taxel_dihedral
   n = 5
   pos = np.stack(np.meshgrid(np.arange(n) - 2.0, np.arange(n) - 2.0, indexing="xy"), -1).reshape(-1, 2)
 

@@ -129,6 +129,67 @@ def test_taxel_drop_changes_the_taxel_mae_only(setup):
     assert same == model.spec(sensor).is_optical, sensor
 
 
+def _mae_pass(model, params, x, rng, sensor):
+  """`mae_losses`' pass for one sensor, by hand: (patches, keep, mask, trunk tokens of the visible)."""
+  keep, mask = ts.mae_masks(model, sensor, ts._sensor_rng(rng, model, sensor), x[sensor].shape[0])
+  patches = tokenizers.patchify(model.spec(sensor), x[sensor])
+  z = model.trunk(params, model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches, keep), keep))
+  return patches, keep, mask, z
+
+
+def test_spectral_weight_adds_the_spectral_loss_to_the_optical_mae_only(setup):
+  _, model, params, x = setup
+  rng = jax.random.key(3)
+  plain = ts.mae_losses(model, params, x, rng)
+  spectral = ts.mae_losses(model, params, x, rng, ts.MaeSettings(spectral_weight=0.5))
+  for sensor in plain:
+    spec = model.spec(sensor)
+    if not spec.is_optical:
+      assert float(spectral[sensor]) == float(plain[sensor]), sensor
+      continue
+    # The same masks and prediction: the difference is the weighted spectral term.
+    patches, keep, mask, z = _mae_pass(model, params, x, rng, sensor)
+    pred = model.decode(params, sensor, z, keep, mask)
+    term = losses.spectral_loss(pred, tokenizers.gather_tokens(patches, mask), spec.patch_time, spec.patch_size)
+    assert float(term) > 0, sensor
+    np.testing.assert_allclose(float(spectral[sensor]), float(plain[sensor]) + 0.5 * float(term), rtol=1e-4)
+
+
+def test_spectral_loss_is_blind_to_where_a_texture_sits_but_not_to_its_scale():
+  rng = np.random.default_rng(0)
+  pt, p = 2, 16
+  frames = rng.normal(size=(1, 3, pt, p, p, 3)).astype(np.float32)
+  target = jnp.asarray(frames.reshape(1, 3, -1))
+  shifted = jnp.asarray(np.roll(frames, (5, 3), axis=(3, 4)).reshape(1, 3, -1))  # circular shift
+  assert float(losses.spectral_loss(shifted, target, pt, p)) < 1e-8
+  assert float(losses.mae_loss(shifted, target, norm_pix_target=False)) > 1.0
+  smoother = jnp.asarray((frames + np.roll(frames, 1, axis=3)).reshape(1, 3, -1) / 2)  # low-passed
+  assert float(losses.spectral_loss(smoother, target, pt, p)) > 0.05
+  g = jax.grad(lambda q: losses.spectral_loss(q, target, pt, p))(jnp.zeros_like(target))
+  assert bool(jnp.isfinite(g).all())
+
+
+def test_summary_heads_add_the_window_level_loss_and_leave_the_rest_as_it_was(setup):
+  import dataclasses
+  _, model, params, x = setup
+  with_heads = HTT(dataclasses.replace(model.config, summary_heads=True), model.specs, model.pairs)
+  p = with_heads.init(jax.random.key(0))
+  for group in params:  # the same draw for every other group
+    assert all(np.array_equal(a, b) for a, b in zip(_leaves(params[group]), _leaves(p[group]))), group
+  rng = jax.random.key(3)
+  plain = ts.mae_losses(model, params, x, rng)
+  summed = ts.mae_losses(with_heads, p, x, rng)
+  for sensor in plain:
+    spec = model.spec(sensor)
+    patches, _, _, z = _mae_pass(model, params, x, rng, sensor)
+    w, b = p["summaries"][sensor]["kernel"], p["summaries"][sensor]["bias"]
+    level = x[sensor].mean(axis=1) if not spec.is_optical else patches.mean(axis=-1)  # taxel: per channel
+    term = float(jnp.mean((z.mean(axis=1) @ w + b - level) ** 2))
+    np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + term, rtol=1e-4)
+  g = jax.grad(lambda q: _mean(ts.mae_losses(with_heads, q, x, rng)))(p)
+  _assert_every_leaf_nonzero(g["summaries"], "summaries")
+
+
 def test_visible_target_tokens_ignore_masked_values(setup):
   _, model, params, x = setup
   rng = jax.random.key(4)

@@ -19,6 +19,11 @@ def get_config(arg=None):
   c.model.trunk_depth = 4
   c.model.decoder_depth = 1
   c.model.predictor_depth = 1
+  # Summary heads (E17, 3 seeds): the pooled trunk tokens must predict the window's levels
+  # linearly, so the linear force probe moved above random weights' on Xela, TAC-02 and GSMini
+  # (+0.07 / +0.13 / +0.39 N) and to within 0.10 N of them on 9DTact (was 0.28 N worse);
+  # classification moved -2.0 to +2.5 points.
+  c.model.summary_heads = True
   c.batch_size = 64
   # The paper's literal objective and schedule (htt_paper.py) at 450 steps gave a backbone barely
   # better than random weights (BUILD_NOTES, issue 18). Measured levers, kept here:

@@ -25,6 +25,10 @@ def get_config(arg=None):
   c.model.predictor_depth = 3  # appendix Architecture: "cross-modal predictors each have depth 3"
   c.model.image_size = 224  # §4.1 / appendix Patching: "resized to 224 x 224"
   c.model.dtype_mm = "float32"  # compute dtype of matmuls; "bfloat16" on accelerators
+  # Not in the paper (False): per-sensor linear heads from the mean of the visible trunk tokens
+  # to the whole window's levels (optical: each token's mean; taxel: each channel's mean), their
+  # MSE added to the sensor's MAE loss, so the pooled representation keeps the load linearly.
+  c.model.summary_heads = False
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"
@@ -51,6 +55,10 @@ def get_config(arg=None):
   # encoder must infer a taxel's load from its neighbours. Measured at 0.5 (E12, BUILD_NOTES
   # issue 18): worse taxel features for both tasks, so it stays off.
   c.mae_taxel_drop = 0.0
+  # Not in the paper (0): weight of a phase-blind term added to each optical sensor's MAE loss,
+  # the MSE between the log amplitude spectra of the predicted and target masked patches
+  # (`losses.spectral_loss`, after MaskFeat's and masked frequency modelling's targets).
+  c.mae_spectral_weight = 0.0
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
   # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a
   # ratio in (0, 1) here masks that fraction instead for MAE (0: the registry's).
@@ -66,6 +74,11 @@ def get_config(arg=None):
   c.data.preset = "large"  # simulator preset generated when data.root is empty
   c.data.cache_dir = "~/.cache/htt_jax"
   c.data.worker_count = 0  # Grain worker processes
+  # Not in the paper ("none"): "dihedral" shows each paired pretraining sample under a random one
+  # of the square's 8 turns and mirrors, the same for both sensors of the pair
+  # (`data_pipelines.augment.PairedDihedral`: optical images turned, taxel grids turned with each
+  # taxel's (x, y) vector).
+  c.data.augment = "none"
   # Grain threads reading in each process: one reads ~30 CPU-default batches/s here, ~20x what the
   # step takes, and a second on the same 2 cores added ~10 ms of CPU per batch (contention).
   c.data.read_threads = 1

@@ -42,10 +42,12 @@ def _compatible(src, dst) -> bool:
 
 
 def with_sensor(model: HTT, spec) -> HTT:
-  """The backbone's model with one more sensor (same architecture and pairs)."""
+  """The backbone's model with one more sensor (same architecture and pairs). Adaptation trains
+  an encoder and a decoder only, so the model has no summary heads (`ModelConfig.summary_heads`)
+  whatever the pretraining run had."""
   if spec.name in [s.name for s in model.specs]:
     raise ValueError(f"the backbone already has sensor {spec.name!r}")
-  return HTT(model.config, model.specs + (spec,), model.pairs)
+  return HTT(dataclasses.replace(model.config, summary_heads=False), model.specs + (spec,), model.pairs)
 
 
 def store_sensor(data_dir, sensor: str):

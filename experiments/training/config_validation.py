@@ -187,6 +187,7 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   for family in ("optical", "taxel"):
     _float(cfg, f"mae_mask_ratio.{family}", 0.0, 1.0, high_open=True)
   _float(cfg, "mae_taxel_drop", 0.0, 1.0, high_open=True)
+  _float(cfg, "mae_spectral_weight", 0.0)
   _float(cfg, "align_weight_max", 0.0)
   _int(cfg, "align_hold_steps", 0)
   _int(cfg, "align_ramp_steps", 0)
@@ -195,6 +196,8 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "keep_checkpoints", 1)
   _int(cfg, "figure_every", 0)
   _int(cfg, "data.worker_count", 0)
+  _require(_get(cfg, "data.augment") in ("none", "dihedral"), "data.augment",
+           f"must be 'none' or 'dihedral', got {_get(cfg, 'data.augment')!r}")
   _int(cfg, "data.read_threads", 1)
   _int(cfg, "data.prefetch", 0)
   _int(cfg, "data.stream_cache_mib", 0)

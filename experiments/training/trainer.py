@@ -76,6 +76,16 @@ def open_store(cfg, root: Path):
   return dataset
 
 
+def pretrain_augment(cfg, dataset):
+  """The pipeline's per-sample augmentation that `config.data.augment` names (None: "none")."""
+  if cfg.data.augment == "none":
+    return None
+  from data_pipelines import augment
+  used = sorted({s for pair in cfg.pairs for s in pair})
+  return augment.PairedDihedral({s: dataset.sensor_specs[s] for s in used},
+                                {s: dataset.norm_stats[s] for s in used})
+
+
 def _barrier(name: str) -> None:
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
@@ -190,8 +200,9 @@ def train(cfg, workdir) -> dict:
   data_iter = iter(pipeline.pretrain_dataset(
       root, pairs=cfg.pairs, batch_size=cfg.batch_size, image_size=cfg.model.image_size,
       seed=cfg.seed, process_index=jax.process_index(), process_count=jax.process_count(),
-      worker_count=cfg.data.worker_count, read_threads=cfg.data.read_threads,
-      prefetch=max(cfg.data.prefetch, 1), cache_bytes=cfg.data.stream_cache_mib * 2**20))
+      worker_count=cfg.data.worker_count, augment=pretrain_augment(cfg, dataset),
+      read_threads=cfg.data.read_threads, prefetch=max(cfg.data.prefetch, 1),
+      cache_bytes=cfg.data.stream_cache_mib * 2**20))
   ckpt = checkpointing.Checkpointer(workdir, keep=cfg.keep_checkpoints)
   state, how = restore_or_init(cfg, ckpt, abstract, init_fn, data_iter)
   start = int(state.step)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,6 +46,9 @@ class ModelConfig:
   predictor_depth: int = 3
   image_size: int = 224
   dtype_mm: str = "float32"
+  # Not in the paper (False): a linear head per sensor from the mean of its visible trunk tokens
+  # to the window's levels (`summary_target`), trained with the MAE loss (`params['summaries']`).
+  summary_heads: bool = False
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -111,6 +115,14 @@ class HTT:
     spec = self.spec(sensor)
     return Decoder(spec, self._image_size(spec), depth=self.config.decoder_depth, **self._common())
 
+  def summary_dim(self, sensor: str) -> int:
+    """Size of `summary_target`: an optical window's level per token, a taxel window's per channel."""
+    spec = self.spec(sensor)
+    return self.num_tokens(sensor) if spec.is_optical else spec.channels
+
+  def summary_module(self, sensor: str) -> nn.Dense:
+    return nn.Dense(self.summary_dim(sensor), dtype=jnp.float32)
+
   def predictor_module(self, src: str, tgt: str) -> Predictor:
     spec = self.spec(tgt)
     return Predictor(spec, self._image_size(spec), depth=self.config.predictor_depth, **self._common())
@@ -152,6 +164,10 @@ class HTT:
         predictor_name(src, tgt): self.predictor_module(src, tgt).init(
             next(keys), jnp.zeros((1, 1, d)), jnp.zeros((1, 1, d)), one, one)["params"]
         for src, tgt in self.ordered_pairs()}
+    if self.config.summary_heads:
+      summary_keys = jax.random.split(jax.random.fold_in(rng, 1), len(self.specs))
+      params["summaries"] = {s.name: self.summary_module(s.name).init(k, jnp.zeros((1, d)))["params"]
+                             for s, k in zip(self.specs, summary_keys)}
     return params
 
   # --- pure forward functions -----------------------------------------------------------
@@ -166,6 +182,11 @@ class HTT:
   def decode(self, params, sensor, z_BxKxD, keep_ids_BxK, mask_ids_BxM):
     return self.decoder_module(sensor).apply({"params": params["decoders"][sensor]},
                                              z_BxKxD, keep_ids_BxK, mask_ids_BxM)
+
+  def summarize(self, params, sensor, z_BxKxD):
+    """The summary head on the mean of a sensor's trunk tokens -> [B, summary_dim]."""
+    return self.summary_module(sensor).apply({"params": params["summaries"][sensor]},
+                                             z_BxKxD.astype(jnp.float32).mean(axis=1))
 
   def predict(self, params, src, tgt, source_BxSxD, z_BxKxD, keep_ids_BxK, mask_ids_BxM):
     return self.predictor_module(src, tgt).apply(

@@ -84,16 +84,20 @@ class MaeSettings:
   taxel_drop: fraction of a taxel window's taxels blanked in its *visible* tokens
     (`tokenizers.drop_taxels`: the same taxels at every time, all axes of each); the masked
     tokens' targets keep every taxel. 0 (the paper): visible tokens as they are.
+  spectral_weight: weight of `losses.spectral_loss` added to each optical sensor's pixel MAE loss
+    (its log amplitude spectrum of the predicted against the target patches). 0 (the paper):
+    the pixel loss alone.
   """
 
   norm_pix_families: tuple[str, ...] = ("optical", "taxel")
   tube_masking: bool = False
   taxel_drop: float = 0.0
+  spectral_weight: float = 0.0
 
   @classmethod
   def from_config(cls, config) -> "MaeSettings":
     return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking),
-               float(config.mae_taxel_drop))
+               float(config.mae_taxel_drop), float(config.mae_spectral_weight))
 
   def norm_pix(self, spec) -> bool:
     return spec.family in self.norm_pix_families
@@ -110,7 +114,9 @@ def mae_masks(model: HTT, sensor: str, rng, batch: int, settings: MaeSettings = 
 
 def mae_losses(model: HTT, params, x_by_sensor, rng,
                settings: MaeSettings = MaeSettings()) -> dict[str, jax.Array]:
-  """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`)."""
+  """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`), plus,
+  when the model has summary heads, the MSE of each sensor's head against its window's levels
+  (`losses.summary_target`)."""
   patches, ids, visible = {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
@@ -125,9 +131,16 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
   z_v = trunk_by_length(model, params, visible)
   out = {}
   for sensor, (keep, mask) in ids.items():
+    spec = model.spec(sensor)
     pred = model.decode(params, sensor, z_v[sensor], keep, mask)
-    out[sensor] = losses.mae_loss(pred, tokenizers.gather_tokens(patches[sensor], mask),
-                                  norm_pix_target=settings.norm_pix(model.spec(sensor)))
+    target = tokenizers.gather_tokens(patches[sensor], mask)
+    out[sensor] = losses.mae_loss(pred, target, norm_pix_target=settings.norm_pix(spec))
+    if settings.spectral_weight and spec.is_optical:
+      out[sensor] += settings.spectral_weight * losses.spectral_loss(
+          pred, target, spec.patch_time, spec.patch_size)
+    if model.config.summary_heads:  # the whole window's levels, linearly from the pooled tokens
+      level = losses.summary_target(patches[sensor], spec.is_optical, spec.channels)
+      out[sensor] += jnp.mean((model.summarize(params, sensor, z_v[sensor]) - level) ** 2)
   return out
 
 
@@ -192,7 +205,7 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
-  mae_taxel_drop, align_weight_max, align_hold_steps, align_ramp_steps,
+  mae_taxel_drop, mae_spectral_weight, align_weight_max, align_hold_steps, align_ramp_steps,
   align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from data_pipelines.sim import taxel as sim_taxel
+from data_pipelines.augment import TAXEL_GRIDS, dihedral, taxel_dihedral
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe.data import TaskData
 from experiments.evaluation.probe.heads import LinearHead, MLPHead, Task, task_loss
@@ -136,45 +136,6 @@ def class_weights(task: Task, y: np.ndarray, balance: str) -> np.ndarray:
   counts = np.bincount(y, minlength=k).astype(np.float64)
   w = np.where(counts > 0, counts.sum() / (k * np.maximum(counts, 1)), 0.0)
   return w.astype(np.float32)
-
-
-def _turn(w: np.ndarray, k: int) -> np.ndarray:
-  """One window [T, H, W, ...] under symmetry k of the square: k % 4 quarter turns of (H, W)
-  (np.rot90 moves (row, col) to (W-1-col, row)), then W mirrored for k >= 4."""
-  w = np.rot90(w, k % 4, axes=(1, 2))
-  return w[:, :, ::-1] if k >= 4 else w
-
-
-# What symmetry k does to a vector (x along W, y along H): a quarter turn takes (x, y) to
-# (y, -x); the mirror negates x.
-_QUARTER, _MIRROR = np.array([[0.0, 1.0], [-1.0, 0.0]]), np.diag([-1.0, 1.0])
-_VECTOR_MAPS = np.stack([(_MIRROR if k >= 4 else np.eye(2)) @ np.linalg.matrix_power(_QUARTER, k % 4)
-                         for k in range(8)]).astype(np.float32)
-
-
-def dihedral(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-  """Optical windows [B, T, H, W, C] (H == W), each under a random one of the square's 8
-  symmetries (`_turn`)."""
-  return np.stack([_turn(w, k) for w, k in zip(x, rng.integers(8, size=len(x)))])
-
-
-def taxel_dihedral(x: np.ndarray, grid: int, norm_stats, rng: np.random.Generator) -> np.ndarray:
-  """Normalised taxel windows [B, T, 3 * grid**2] (channel = 3 * (grid * row + col) + axis, x
-  along columns, y along rows), each under a random one of the square's 8 symmetries: the grid
-  turned and mirrored as `dihedral` turns an image, each taxel's (x, y) turned with it. The
-  symmetry acts on the signal (x * std + mean, normalisation undone), then it is normalised
-  again."""
-  mean, std = (np.asarray(a, np.float32) for a in norm_stats)
-  b, t, _ = x.shape
-  v = (x * std + mean).reshape(b, t, grid, grid, 3)
-  ks = rng.integers(8, size=b)
-  out = np.stack([_turn(w, k) for w, k in zip(v, ks)])
-  out[..., :2] = np.einsum("bij,bthwj->bthwi", _VECTOR_MAPS[ks], out[..., :2])
-  return ((out.reshape(b, t, -1) - mean) / std).astype(np.float32)
-
-
-# Square taxel grids with the registry's channel layout: the simulator's models of them.
-TAXEL_GRIDS = {m.name: m.rows for m in sim_taxel.MODELS.values() if m.rows == m.cols}
 
 
 def augments(task: Task, spec, cfg: ProbeConfig) -> bool:
