@@ -190,6 +190,49 @@ def test_summary_heads_add_the_window_level_loss_and_leave_the_rest_as_it_was(se
   _assert_every_leaf_nonzero(g["summaries"], "summaries")
 
 
+def test_summary_texture_adds_position_free_texture_parts_to_the_heads_target(setup):
+  import dataclasses
+  _, model, params, x = setup
+  textured = HTT(dataclasses.replace(model.config, summary_heads=True, summary_texture=True),
+                 model.specs, model.pairs)
+  p = textured.init(jax.random.key(0))
+  rng = np.random.default_rng(0)
+  for sensor in x:
+    spec = model.spec(sensor)
+    patches = tokenizers.patchify(spec, x[sensor])
+    parts = losses.summary_target(patches, spec, texture=True)
+    level, = losses.summary_target(patches, spec)  # texture off: the levels alone
+    np.testing.assert_array_equal(parts[0], level)
+    assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == p["summaries"][sensor]["bias"].shape[0]
+    if spec.is_optical:  # a token permutation and a circular shift inside every patch keep the spectrum
+      b, n, _ = patches.shape
+      moved = np.asarray(patches)[:, rng.permutation(n)].reshape(b, n, spec.patch_time, spec.patch_size, spec.patch_size, 3)
+      moved = np.roll(moved, (3, 5), axis=(3, 4)).reshape(b, n, -1)  # rows, columns
+      np.testing.assert_allclose(losses.summary_target(jnp.asarray(moved), spec, True)[1], parts[1], rtol=1e-4, atol=1e-4)
+      assert not np.allclose(losses.summary_target(2 * patches, spec, True)[1], parts[1], atol=1e-2)
+    else:  # sorted levels forget which taxel carries the load; the std is each channel's over time
+      series = np.asarray(x[sensor])
+      perm = np.concatenate([3 * t + np.arange(3) for t in rng.permutation(spec.channels // 3)])
+      swapped = losses.summary_target(tokenizers.patchify(spec, jnp.asarray(series[..., perm])), spec, True)
+      np.testing.assert_allclose(swapped[1], parts[1], rtol=1e-5, atol=1e-6)
+      assert not np.allclose(swapped[0], parts[0])
+      np.testing.assert_allclose(parts[2], series.std(axis=1), rtol=1e-4, atol=1e-5)
+  rng_key = jax.random.key(3)
+  with_levels = HTT(dataclasses.replace(textured.config, summary_texture=False), model.specs, model.pairs)
+  plain = ts.mae_losses(model, params, x, rng_key)
+  summed = ts.mae_losses(textured, p, x, rng_key)
+  for sensor in plain:
+    spec = model.spec(sensor)
+    patches, _, _, z = _mae_pass(model, params, x, rng_key, sensor)
+    pred = z.mean(axis=1) @ p["summaries"][sensor]["kernel"] + p["summaries"][sensor]["bias"]
+    term, start = 0.0, 0
+    for part in losses.summary_target(patches, spec, True):  # one MSE per part
+      term += float(jnp.mean((pred[:, start:start + part.shape[1]] - part) ** 2))
+      start += part.shape[1]
+    np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + term, rtol=1e-4)
+    assert with_levels.summary_dim(sensor) < textured.summary_dim(sensor)
+
+
 def test_visible_target_tokens_ignore_masked_values(setup):
   _, model, params, x = setup
   rng = jax.random.key(4)

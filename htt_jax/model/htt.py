@@ -49,6 +49,9 @@ class ModelConfig:
   # Not in the paper (False): a linear head per sensor from the mean of its visible trunk tokens
   # to the window's levels (`summary_target`), trained with the MAE loss (`params['summaries']`).
   summary_heads: bool = False
+  # Not in the paper (False); with summary_heads only: the heads also predict the window's
+  # texture statistics (`summary_target(texture=True)`: spectra, sorted loads, vibration).
+  summary_texture: bool = False
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -116,9 +119,14 @@ class HTT:
     return Decoder(spec, self._image_size(spec), depth=self.config.decoder_depth, **self._common())
 
   def summary_dim(self, sensor: str) -> int:
-    """Size of `summary_target`: an optical window's level per token, a taxel window's per channel."""
+    """Width of `summary_target`'s parts together: an optical window's level per token (and,
+    with texture, its mean patch spectrum), a taxel window's per channel (and, with texture, the
+    sorted levels and each channel's std)."""
     spec = self.spec(sensor)
-    return self.num_tokens(sensor) if spec.is_optical else spec.channels
+    if spec.is_optical:
+      spectrum = spec.patch_time * spec.patch_size * (spec.patch_size // 2 + 1) * 3
+      return self.num_tokens(sensor) + (spectrum if self.config.summary_texture else 0)
+    return spec.channels * (3 if self.config.summary_texture else 1)
 
   def summary_module(self, sensor: str) -> nn.Dense:
     return nn.Dense(self.summary_dim(sensor), dtype=jnp.float32)

@@ -45,15 +45,41 @@ def spectral_loss(pred_BxMxP, target_patches_BxMxP, patch_time: int, patch_size:
   return jnp.mean(diff * diff)
 
 
-def summary_target(patches_BxNxP, is_optical: bool, channels: int):
-  """The levels of a whole window from its patches [B, N, P]: an optical window's mean per token
-  [B, N] (where the gel is pressed, and how deep), a taxel window's mean per channel [B, C] (the
-  load on each taxel axis)."""
+def summary_target(patches_BxNxP, spec, texture: bool = False) -> list:
+  """The whole window's summaries from its patches [B, N, P], as a list of parts (each part's
+  MSE is one term). Always the levels: an optical window's mean per token [B, N] (where the gel
+  is pressed, and how deep), a taxel window's mean per channel [B, C] (the load on each taxel
+  axis). With `texture`, what the raw-signal baselines read the object from, without where:
+  optical, the mean over tokens of each patch's log amplitude spectrum [B, pt * p * (p//2+1) * 3]
+  (the texture's scale and orientation); taxel, the channel means sorted within each axis (the
+  load's distribution over taxels) and each channel's standard deviation over time (vibration),
+  [B, 2C]."""
   patches = patches_BxNxP.astype(jnp.float32)
-  if is_optical:
-    return patches.mean(axis=-1)
   b = patches.shape[0]
-  return patches.reshape(b, -1, channels).mean(axis=1)
+  if spec.is_optical:
+    parts = [patches.mean(axis=-1)]
+    if texture:
+      spectrum = log_amplitude_spectrum(patches, spec.patch_time, spec.patch_size)
+      parts.append(spectrum.mean(axis=1).reshape(b, -1))
+    return parts
+  series = patches.reshape(b, -1, spec.channels)             # [B, time, C]
+  level = series.mean(axis=1)
+  parts = [level]
+  if texture:
+    axes = 3 if spec.channels % 3 == 0 else 1                 # (x, y, z) per taxel, or one axis
+    by_axis = jnp.sort(level.reshape(b, -1, axes), axis=1)    # [B, taxels, axes], taxels sorted
+    parts += [by_axis.reshape(b, -1), series.std(axis=1)]
+  return parts
+
+
+def summary_loss(pred_BxS, parts) -> jnp.ndarray:
+  """Sum over parts of the MSE between the head's slice for that part and the part."""
+  total, start = 0.0, 0
+  for part in parts:
+    diff = pred_BxS[:, start:start + part.shape[1]].astype(jnp.float32) - part
+    total += jnp.mean(diff * diff)
+    start += part.shape[1]
+  return total
 
 
 def align_loss(pred_BxMxD, target_BxMxD):

@@ -138,9 +138,9 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
     if settings.spectral_weight and spec.is_optical:
       out[sensor] += settings.spectral_weight * losses.spectral_loss(
           pred, target, spec.patch_time, spec.patch_size)
-    if model.config.summary_heads:  # the whole window's levels, linearly from the pooled tokens
-      level = losses.summary_target(patches[sensor], spec.is_optical, spec.channels)
-      out[sensor] += jnp.mean((model.summarize(params, sensor, z_v[sensor]) - level) ** 2)
+    if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
+      parts = losses.summary_target(patches[sensor], spec, model.config.summary_texture)
+      out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts)
   return out
 
 
