@@ -82,7 +82,7 @@ IMPOSSIBLE = {
     "model.trunk_depth": [0],
     "model.decoder_depth": [-1],
     "model.dtype_mm": ["float8", "int32"],
-    "model.summary_texture": [True],  # the tiny config has no summary heads to carry it
+    "model.summary_texture": ["window", "all"],  # the tiny config has no summary heads to carry it
     "optim.peak_lr": [0.0, -1e-3, math.inf, math.nan],
     "optim.init_lr": [-1e-6],
     "optim.end_lr": [-1e-6, math.nan],

@@ -190,47 +190,52 @@ def test_summary_heads_add_the_window_level_loss_and_leave_the_rest_as_it_was(se
   _assert_every_leaf_nonzero(g["summaries"], "summaries")
 
 
-def test_summary_texture_adds_position_free_texture_parts_to_the_heads_target(setup):
+def test_texture_target_forgets_where_the_texture_and_the_load_are():
+  from htt_jax import sensors
+  rng = np.random.default_rng(0)
+  optical, taxel = sensors.get("gsmini"), sensors.get("xela")
+  pt, p = optical.patch_time, optical.patch_size
+  patches = jnp.asarray(rng.normal(size=(2, 6, pt * p * p * 3)).astype(np.float32))
+  spectrum, = losses.texture_target(patches, optical)
+  assert spectrum.shape == (2, pt * p * (p // 2 + 1) * 3)
+  moved = np.asarray(patches)[:, rng.permutation(6)].reshape(2, 6, pt, p, p, 3)
+  moved = np.roll(moved, (3, 5), axis=(3, 4)).reshape(2, 6, -1)  # tokens permuted, rows and columns shifted
+  np.testing.assert_allclose(losses.texture_target(jnp.asarray(moved), optical)[0], spectrum, rtol=1e-4, atol=1e-4)
+  assert not np.allclose(losses.texture_target(2 * patches, optical)[0], spectrum, atol=1e-2)
+  series = rng.normal(size=(2, 20, taxel.channels)).astype(np.float32)
+  perm = np.concatenate([3 * t + np.arange(3) for t in rng.permutation(taxel.channels // 3)])
+  sorted_levels, std = losses.texture_target(tokenizers.patchify(taxel, jnp.asarray(series)), taxel)
+  swapped = losses.texture_target(tokenizers.patchify(taxel, jnp.asarray(series[..., perm])), taxel)
+  np.testing.assert_allclose(swapped[0], sorted_levels, rtol=1e-5, atol=1e-6)  # which taxel: forgotten
+  np.testing.assert_allclose(std, series.std(axis=1), rtol=1e-4, atol=1e-5)
+  levels = series.mean(axis=1).reshape(2, -1, 3)
+  np.testing.assert_allclose(sorted_levels.reshape(2, -1, 3), np.sort(levels, axis=1), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("texture", ["window", "visible"])
+def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture):
   import dataclasses
   _, model, params, x = setup
-  textured = HTT(dataclasses.replace(model.config, summary_heads=True, summary_texture=True),
+  textured = HTT(dataclasses.replace(model.config, summary_heads=True, summary_texture=texture),
                  model.specs, model.pairs)
+  levels_only = HTT(dataclasses.replace(textured.config, summary_texture="none"), model.specs, model.pairs)
   p = textured.init(jax.random.key(0))
-  rng = np.random.default_rng(0)
-  for sensor in x:
-    spec = model.spec(sensor)
-    patches = tokenizers.patchify(spec, x[sensor])
-    parts = losses.summary_target(patches, spec, texture=True)
-    level, = losses.summary_target(patches, spec)  # texture off: the levels alone
-    np.testing.assert_array_equal(parts[0], level)
-    assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == p["summaries"][sensor]["bias"].shape[0]
-    if spec.is_optical:  # a token permutation and a circular shift inside every patch keep the spectrum
-      b, n, _ = patches.shape
-      moved = np.asarray(patches)[:, rng.permutation(n)].reshape(b, n, spec.patch_time, spec.patch_size, spec.patch_size, 3)
-      moved = np.roll(moved, (3, 5), axis=(3, 4)).reshape(b, n, -1)  # rows, columns
-      np.testing.assert_allclose(losses.summary_target(jnp.asarray(moved), spec, True)[1], parts[1], rtol=1e-4, atol=1e-4)
-      assert not np.allclose(losses.summary_target(2 * patches, spec, True)[1], parts[1], atol=1e-2)
-    else:  # sorted levels forget which taxel carries the load; the std is each channel's over time
-      series = np.asarray(x[sensor])
-      perm = np.concatenate([3 * t + np.arange(3) for t in rng.permutation(spec.channels // 3)])
-      swapped = losses.summary_target(tokenizers.patchify(spec, jnp.asarray(series[..., perm])), spec, True)
-      np.testing.assert_allclose(swapped[1], parts[1], rtol=1e-5, atol=1e-6)
-      assert not np.allclose(swapped[0], parts[0])
-      np.testing.assert_allclose(parts[2], series.std(axis=1), rtol=1e-4, atol=1e-5)
-  rng_key = jax.random.key(3)
-  with_levels = HTT(dataclasses.replace(textured.config, summary_texture=False), model.specs, model.pairs)
-  plain = ts.mae_losses(model, params, x, rng_key)
-  summed = ts.mae_losses(textured, p, x, rng_key)
+  rng = jax.random.key(3)
+  plain = ts.mae_losses(model, params, x, rng)
+  summed = ts.mae_losses(textured, p, x, rng)
   for sensor in plain:
     spec = model.spec(sensor)
-    patches, _, _, z = _mae_pass(model, params, x, rng_key, sensor)
+    patches, keep, _, z = _mae_pass(model, params, x, rng, sensor)
     pred = z.mean(axis=1) @ p["summaries"][sensor]["kernel"] + p["summaries"][sensor]["bias"]
+    source = patches if texture == "window" else tokenizers.gather_tokens(patches, keep)
+    parts = [losses.summary_target(patches, spec)] + losses.texture_target(source, spec)
+    assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == pred.shape[1]
+    assert levels_only.summary_dim(sensor) == parts[0].shape[1]
     term, start = 0.0, 0
-    for part in losses.summary_target(patches, spec, True):  # one MSE per part
+    for part in parts:
       term += float(jnp.mean((pred[:, start:start + part.shape[1]] - part) ** 2))
       start += part.shape[1]
     np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + term, rtol=1e-4)
-    assert with_levels.summary_dim(sensor) < textured.summary_dim(sensor)
 
 
 def test_visible_target_tokens_ignore_masked_values(setup):

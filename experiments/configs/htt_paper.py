@@ -29,9 +29,10 @@ def get_config(arg=None):
   # to the whole window's levels (optical: each token's mean; taxel: each channel's mean), their
   # MSE added to the sensor's MAE loss, so the pooled representation keeps the load linearly.
   c.model.summary_heads = False
-  # Not in the paper (False): with the heads, the window's texture statistics as well (optical:
-  # the mean patch log amplitude spectrum; taxel: sorted channel levels and each channel's std).
-  c.model.summary_texture = False
+  # Not in the paper ("none"): with the heads, texture statistics as well (optical: the mean patch
+  # log amplitude spectrum; taxel: sorted channel levels and each channel's std), of the whole
+  # window ("window") or of the patches the encoder saw ("visible").
+  c.model.summary_texture = "none"
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"

@@ -162,8 +162,11 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
                f"{image_size} is not a multiple of {name}'s patch size {spec.patch_size}")
   _require(_get(cfg, "model.dtype_mm") in ("float32", "bfloat16", "float16"), "model.dtype_mm",
            f"must be float32, bfloat16 or float16, got {_get(cfg, 'model.dtype_mm')!r}")
-  _require(not _get(cfg, "model.summary_texture") or _get(cfg, "model.summary_heads"),
-           "model.summary_texture", "needs model.summary_heads=True (the texture is a part of the heads' target)")
+  texture = _get(cfg, "model.summary_texture")
+  _require(texture in ("none", "window", "visible"), "model.summary_texture",
+           f"must be 'none', 'window' or 'visible', got {texture!r}")
+  _require(texture == "none" or _get(cfg, "model.summary_heads"), "model.summary_texture",
+           "needs model.summary_heads=True (the texture is a part of the heads' target)")
 
   batch = _int(cfg, "batch_size", 1)
   per_pair, rem = divmod(batch, len(pairs))

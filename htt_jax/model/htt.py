@@ -49,9 +49,10 @@ class ModelConfig:
   # Not in the paper (False): a linear head per sensor from the mean of its visible trunk tokens
   # to the window's levels (`summary_target`), trained with the MAE loss (`params['summaries']`).
   summary_heads: bool = False
-  # Not in the paper (False); with summary_heads only: the heads also predict the window's
-  # texture statistics (`summary_target(texture=True)`: spectra, sorted loads, vibration).
-  summary_texture: bool = False
+  # Not in the paper ("none"); with summary_heads only: the heads also predict texture statistics
+  # (`losses.texture_target`: spectra, sorted loads, vibration) of the whole window ("window") or
+  # of the patches the encoder saw ("visible").
+  summary_texture: str = "none"
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -125,8 +126,8 @@ class HTT:
     spec = self.spec(sensor)
     if spec.is_optical:
       spectrum = spec.patch_time * spec.patch_size * (spec.patch_size // 2 + 1) * 3
-      return self.num_tokens(sensor) + (spectrum if self.config.summary_texture else 0)
-    return spec.channels * (3 if self.config.summary_texture else 1)
+      return self.num_tokens(sensor) + (spectrum if self.config.summary_texture != "none" else 0)
+    return spec.channels * (3 if self.config.summary_texture != "none" else 1)
 
   def summary_module(self, sensor: str) -> nn.Dense:
     return nn.Dense(self.summary_dim(sensor), dtype=jnp.float32)

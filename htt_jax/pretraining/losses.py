@@ -45,31 +45,30 @@ def spectral_loss(pred_BxMxP, target_patches_BxMxP, patch_time: int, patch_size:
   return jnp.mean(diff * diff)
 
 
-def summary_target(patches_BxNxP, spec, texture: bool = False) -> list:
-  """The whole window's summaries from its patches [B, N, P], as a list of parts (each part's
-  MSE is one term). Always the levels: an optical window's mean per token [B, N] (where the gel
-  is pressed, and how deep), a taxel window's mean per channel [B, C] (the load on each taxel
-  axis). With `texture`, what the raw-signal baselines read the object from, without where:
-  optical, the mean over tokens of each patch's log amplitude spectrum [B, pt * p * (p//2+1) * 3]
-  (the texture's scale and orientation); taxel, the channel means sorted within each axis (the
-  load's distribution over taxels) and each channel's standard deviation over time (vibration),
-  [B, 2C]."""
+def summary_target(patches_BxNxP, spec):
+  """The levels of a whole window from its patches [B, N, P]: an optical window's mean per token
+  [B, N] (where the gel is pressed, and how deep), a taxel window's mean per channel [B, C] (the
+  load on each taxel axis)."""
   patches = patches_BxNxP.astype(jnp.float32)
+  if spec.is_optical:
+    return patches.mean(axis=-1)
+  return patches.reshape(patches.shape[0], -1, spec.channels).mean(axis=1)
+
+
+def texture_target(patches_BxKxP, spec) -> list:
+  """What the raw-signal baselines read the object from, without where, of the patches [B, K, P]
+  given, as a list of parts: optical, the mean over patches of each one's log amplitude spectrum
+  [B, pt * p * (p//2+1) * 3] (the texture's scale and orientation); taxel, the channel means
+  sorted within each axis (the load's distribution over taxels) and each channel's standard
+  deviation over time (vibration), [B, C] each."""
+  patches = patches_BxKxP.astype(jnp.float32)
   b = patches.shape[0]
   if spec.is_optical:
-    parts = [patches.mean(axis=-1)]
-    if texture:
-      spectrum = log_amplitude_spectrum(patches, spec.patch_time, spec.patch_size)
-      parts.append(spectrum.mean(axis=1).reshape(b, -1))
-    return parts
+    return [log_amplitude_spectrum(patches, spec.patch_time, spec.patch_size).mean(axis=1).reshape(b, -1)]
   series = patches.reshape(b, -1, spec.channels)             # [B, time, C]
-  level = series.mean(axis=1)
-  parts = [level]
-  if texture:
-    axes = 3 if spec.channels % 3 == 0 else 1                 # (x, y, z) per taxel, or one axis
-    by_axis = jnp.sort(level.reshape(b, -1, axes), axis=1)    # [B, taxels, axes], taxels sorted
-    parts += [by_axis.reshape(b, -1), series.std(axis=1)]
-  return parts
+  axes = 3 if spec.channels % 3 == 0 else 1                   # (x, y, z) per taxel, or one axis
+  by_axis = jnp.sort(series.mean(axis=1).reshape(b, -1, axes), axis=1)  # [B, taxels, axes], taxels sorted
+  return [by_axis.reshape(b, -1), series.std(axis=1)]
 
 
 def summary_loss(pred_BxS, parts) -> jnp.ndarray:

@@ -117,17 +117,18 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
   """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`), plus,
   when the model has summary heads, the MSE of each sensor's head against its window's levels
   (`losses.summary_target`)."""
-  patches, ids, visible = {}, {}, {}
+  patches, ids, seen, visible = {}, {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
     patches[sensor] = tokenizers.patchify(spec, x)
     sensor_rng = _sensor_rng(rng, model, sensor)
     keep, mask = mae_masks(model, sensor, sensor_rng, patches[sensor].shape[0], settings)
     ids[sensor] = (keep, mask)
-    seen = tokenizers.gather_tokens(patches[sensor], keep)
+    seen[sensor] = tokenizers.gather_tokens(patches[sensor], keep)
     if settings.taxel_drop and not spec.is_optical:
-      seen = tokenizers.drop_taxels(jax.random.fold_in(sensor_rng, 1), spec, seen, settings.taxel_drop)
-    visible[sensor] = model.encode_tokens(params, sensor, seen, keep)
+      seen[sensor] = tokenizers.drop_taxels(jax.random.fold_in(sensor_rng, 1), spec, seen[sensor],
+                                            settings.taxel_drop)
+    visible[sensor] = model.encode_tokens(params, sensor, seen[sensor], keep)
   z_v = trunk_by_length(model, params, visible)
   out = {}
   for sensor, (keep, mask) in ids.items():
@@ -139,7 +140,10 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
       out[sensor] += settings.spectral_weight * losses.spectral_loss(
           pred, target, spec.patch_time, spec.patch_size)
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
-      parts = losses.summary_target(patches[sensor], spec, model.config.summary_texture)
+      parts = [losses.summary_target(patches[sensor], spec)]
+      texture = model.config.summary_texture
+      if texture != "none":
+        parts += losses.texture_target(patches[sensor] if texture == "window" else seen[sensor], spec)
       out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts)
   return out
 
