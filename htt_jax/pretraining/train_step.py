@@ -116,7 +116,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
                settings: MaeSettings = MaeSettings()) -> dict[str, jax.Array]:
   """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`), plus,
   when the model has summary heads, the MSE of each sensor's head against its window's levels
-  (`losses.summary_target`)."""
+  (`losses.summary_target`) and, per `ModelConfig.summary_texture`, against the texture
+  statistics (`losses.texture_target`) of the whole window or of the patches the encoder saw."""
   patches, ids, seen, visible = {}, {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
