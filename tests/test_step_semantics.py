@@ -129,6 +129,12 @@ def test_taxel_drop_changes_the_taxel_mae_only(setup):
     assert same == model.spec(sensor).is_optical, sensor
 
 
+def _with(model, **changes):
+  """The model with `changes` to its ModelConfig (same sensors and pairs)."""
+  import dataclasses
+  return HTT(dataclasses.replace(model.config, **changes), model.specs, model.pairs)
+
+
 def _mae_pass(model, params, x, rng, sensor):
   """`mae_losses`' pass for one sensor, by hand: (patches, keep, mask, trunk tokens of the visible)."""
   keep, mask = ts.mae_masks(model, sensor, ts._sensor_rng(rng, model, sensor), x[sensor].shape[0])
@@ -170,9 +176,8 @@ def test_spectral_loss_is_blind_to_where_a_texture_sits_but_not_to_its_scale():
 
 
 def test_summary_heads_add_the_window_level_loss_and_leave_the_rest_as_it_was(setup):
-  import dataclasses
   _, model, params, x = setup
-  with_heads = HTT(dataclasses.replace(model.config, summary_heads=True), model.specs, model.pairs)
+  with_heads = _with(model, summary_heads=True)
   p = with_heads.init(jax.random.key(0))
   for group in params:  # the same draw for every other group
     assert all(np.array_equal(a, b) for a, b in zip(_leaves(params[group]), _leaves(p[group]))), group
@@ -214,11 +219,9 @@ def test_texture_target_forgets_where_the_texture_and_the_load_are():
 
 @pytest.mark.parametrize("texture", ["window", "visible"])
 def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture):
-  import dataclasses
   _, model, params, x = setup
-  textured = HTT(dataclasses.replace(model.config, summary_heads=True, summary_texture=texture),
-                 model.specs, model.pairs)
-  levels_only = HTT(dataclasses.replace(textured.config, summary_texture="none"), model.specs, model.pairs)
+  textured = _with(model, summary_heads=True, summary_texture=texture)
+  levels_only = _with(textured, summary_texture="none")
   p = textured.init(jax.random.key(0))
   rng = jax.random.key(3)
   plain = ts.mae_losses(model, params, x, rng)
