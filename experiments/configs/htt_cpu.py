@@ -24,6 +24,11 @@ def get_config(arg=None):
   # (+0.07 / +0.13 / +0.39 N) and to within 0.10 N of them on 9DTact (was 0.28 N worse);
   # classification moved -2.0 to +2.5 points.
   c.model.summary_heads = True
+  # ... and they also predict the texture statistics of the patches the encoder saw (E19b, 3
+  # seeds, linear mean-pool gap over random weights): classification +3.3 / +6.1 / +4.8 / +11.3
+  # points (Xela / TAC-02 / 9DTact / GSMini; levels only: +4.5 / +3.9 / +4.9 / +4.1), force
+  # better than random weights on all four (+0.16 / +0.13 / +0.08 / +0.24 N).
+  c.model.summary_texture = "visible"
   c.batch_size = 64
   # The paper's literal objective and schedule (htt_paper.py) at 450 steps gave a backbone barely
   # better than random weights (BUILD_NOTES, issue 18). Measured levers, kept here:

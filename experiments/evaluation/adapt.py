@@ -47,7 +47,8 @@ def with_sensor(model: HTT, spec) -> HTT:
   whatever the pretraining run had."""
   if spec.name in [s.name for s in model.specs]:
     raise ValueError(f"the backbone already has sensor {spec.name!r}")
-  return HTT(dataclasses.replace(model.config, summary_heads=False), model.specs + (spec,), model.pairs)
+  config = dataclasses.replace(model.config, summary_heads=False, summary_texture="none")
+  return HTT(config, model.specs + (spec,), model.pairs)
 
 
 def store_sensor(data_dir, sensor: str):
