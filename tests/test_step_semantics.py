@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import htt_tiny
-from htt_jax.model import tokenizers
+from htt_jax.model import summaries, tokenizers
 from htt_jax.model.htt import HTT, ModelConfig
 from htt_jax.pretraining import losses, optimizer
 from htt_jax.pretraining import train_step as ts
@@ -195,22 +195,22 @@ def test_summary_heads_add_the_window_level_loss_and_leave_the_rest_as_it_was(se
   _assert_every_leaf_nonzero(g["summaries"], "summaries")
 
 
-def test_texture_target_forgets_where_the_texture_and_the_load_are():
+def test_summary_texture_forgets_where_the_texture_and_the_load_are():
   from htt_jax import sensors
   rng = np.random.default_rng(0)
   optical, taxel = sensors.get("gsmini"), sensors.get("xela")
   pt, p = optical.patch_time, optical.patch_size
   patches = jnp.asarray(rng.normal(size=(2, 6, pt * p * p * 3)).astype(np.float32))
-  spectrum, = losses.texture_target(patches, optical)
+  spectrum, = summaries.texture(patches, optical)
   assert spectrum.shape == (2, pt * p * (p // 2 + 1) * 3)
   moved = np.asarray(patches)[:, rng.permutation(6)].reshape(2, 6, pt, p, p, 3)
   moved = np.roll(moved, (3, 5), axis=(3, 4)).reshape(2, 6, -1)  # tokens permuted, rows and columns shifted
-  np.testing.assert_allclose(losses.texture_target(jnp.asarray(moved), optical)[0], spectrum, rtol=1e-4, atol=1e-4)
-  assert not np.allclose(losses.texture_target(2 * patches, optical)[0], spectrum, atol=1e-2)
+  np.testing.assert_allclose(summaries.texture(jnp.asarray(moved), optical)[0], spectrum, rtol=1e-4, atol=1e-4)
+  assert not np.allclose(summaries.texture(2 * patches, optical)[0], spectrum, atol=1e-2)
   series = rng.normal(size=(2, 20, taxel.channels)).astype(np.float32)
   perm = np.concatenate([3 * t + np.arange(3) for t in rng.permutation(taxel.channels // 3)])
-  sorted_levels, std = losses.texture_target(tokenizers.patchify(taxel, jnp.asarray(series)), taxel)
-  swapped = losses.texture_target(tokenizers.patchify(taxel, jnp.asarray(series[..., perm])), taxel)
+  sorted_levels, std = summaries.texture(tokenizers.patchify(taxel, jnp.asarray(series)), taxel)
+  swapped = summaries.texture(tokenizers.patchify(taxel, jnp.asarray(series[..., perm])), taxel)
   np.testing.assert_allclose(swapped[0], sorted_levels, rtol=1e-5, atol=1e-6)  # which taxel: forgotten
   np.testing.assert_allclose(std, series.std(axis=1), rtol=1e-4, atol=1e-5)
   levels = series.mean(axis=1).reshape(2, -1, 3)
@@ -231,7 +231,7 @@ def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(s
     patches, keep, _, z = _mae_pass(model, params, x, rng, sensor)
     pred = z.mean(axis=1) @ p["summaries"][sensor]["kernel"] + p["summaries"][sensor]["bias"]
     source = patches if texture == "window" else tokenizers.gather_tokens(patches, keep)
-    parts = [losses.summary_target(patches, spec)] + losses.texture_target(source, spec)
+    parts = [summaries.levels(patches, spec)] + summaries.texture(source, spec)
     assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == pred.shape[1]
     assert levels_only.summary_dim(sensor) == parts[0].shape[1]
     term, start = 0.0, 0

@@ -7,5 +7,6 @@
   trunk       T: the shared self-attention trunk
   decoders    D_i: MAE decoders with mask tokens
   predictors  P_ij: cross-sensor latent predictors
+  summaries   what the summary heads predict (not in the paper): a window's levels and texture
   htt         HTT: the parts assembled (`{'encoders', 'trunk', 'decoders', 'predictors'}`), embed()
 """

@@ -10,6 +10,7 @@ Each box is its own pure Flax module applied to its own sub-tree, so a backbone 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from htt_jax import sensors as sensor_registry
-from htt_jax.model import tokenizers
+from htt_jax.model import summaries, tokenizers
 from htt_jax.model.decoders import Decoder
 from htt_jax.model.encoders import Encoder
 from htt_jax.model.predictors import Predictor
@@ -47,10 +48,10 @@ class ModelConfig:
   image_size: int = 224
   dtype_mm: str = "float32"
   # Not in the paper (False): a linear head per sensor from the mean of its visible trunk tokens
-  # to the window's levels (`summary_target`), trained with the MAE loss (`params['summaries']`).
+  # to the window's levels (`summaries.levels`), trained with the MAE loss (`params['summaries']`).
   summary_heads: bool = False
   # Not in the paper ("none"); with summary_heads only: the heads also predict texture statistics
-  # (`losses.texture_target`: spectra, sorted loads, vibration) of the whole window ("window") or
+  # (`summaries.texture`: spectra, sorted loads, vibration) of the whole window ("window") or
   # of the patches the encoder saw ("visible").
   summary_texture: str = "none"
 
@@ -119,15 +120,23 @@ class HTT:
     spec = self.spec(sensor)
     return Decoder(spec, self._image_size(spec), depth=self.config.decoder_depth, **self._common())
 
-  def summary_dim(self, sensor: str) -> int:
-    """Width of `summary_target`'s parts together: an optical window's level per token (and,
-    with texture, its mean patch spectrum), a taxel window's per channel (and, with texture, the
-    sorted levels and each channel's std)."""
+  def summary_targets(self, sensor: str, patches_BxNxP, seen_BxKxP) -> list:
+    """What the sensor's summary head predicts, as a list of parts [B, width]: the window's
+    levels and, per `ModelConfig.summary_texture`, the texture statistics of the whole window
+    (`patches`) or of the patches the encoder saw (`seen`) (`summaries`)."""
     spec = self.spec(sensor)
-    if spec.is_optical:
-      spectrum = spec.patch_time * spec.patch_size * (spec.patch_size // 2 + 1) * 3
-      return self.num_tokens(sensor) + (spectrum if self.config.summary_texture != "none" else 0)
-    return spec.channels * (3 if self.config.summary_texture != "none" else 1)
+    parts = [summaries.levels(patches_BxNxP, spec)]
+    texture = self.config.summary_texture
+    if texture != "none":
+      parts += summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
+    return parts
+
+  def summary_dim(self, sensor: str) -> int:
+    """Width of `summary_targets`' parts together."""
+    spec = self.spec(sensor)
+    window = jax.ShapeDtypeStruct((1, self.num_tokens(sensor), spec.patch_dim()), jnp.float32)
+    parts = jax.eval_shape(functools.partial(self.summary_targets, sensor), window, window)
+    return sum(part.shape[1] for part in parts)
 
   def summary_module(self, sensor: str) -> nn.Dense:
     return nn.Dense(self.summary_dim(sensor), dtype=jnp.float32)

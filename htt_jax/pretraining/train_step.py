@@ -115,9 +115,9 @@ def mae_masks(model: HTT, sensor: str, rng, batch: int, settings: MaeSettings = 
 def mae_losses(model: HTT, params, x_by_sensor, rng,
                settings: MaeSettings = MaeSettings()) -> dict[str, jax.Array]:
   """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`), plus,
-  when the model has summary heads, the MSE of each sensor's head against its window's levels
-  (`losses.summary_target`) and, per `ModelConfig.summary_texture`, against the texture
-  statistics (`losses.texture_target`) of the whole window or of the patches the encoder saw."""
+  when the model has summary heads, the MSE of each sensor's head against each part of its
+  `HTT.summary_targets`: the window's levels and, per `ModelConfig.summary_texture`, the
+  texture statistics of the whole window or of the patches the encoder saw."""
   patches, ids, seen, visible = {}, {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
@@ -141,10 +141,7 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
       out[sensor] += settings.spectral_weight * losses.spectral_loss(
           pred, target, spec.patch_time, spec.patch_size)
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
-      parts = [losses.summary_target(patches[sensor], spec)]
-      texture = model.config.summary_texture
-      if texture != "none":
-        parts += losses.texture_target(patches[sensor] if texture == "window" else seen[sensor], spec)
+      parts = model.summary_targets(sensor, patches[sensor], seen[sensor])
       out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts)
   return out
 

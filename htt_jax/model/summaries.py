@@ -1,0 +1,47 @@
+"""What the summary heads (`ModelConfig.summary_heads`, not in the paper) predict of a window,
+from its patches: its levels and, optionally, its texture statistics (float32, pure jnp).
+
+  levels                  where and how hard the window is pressed
+  texture                 what the raw-signal baselines read the object from, without where
+  log_amplitude_spectrum  an optical patch's texture (also the spectral MAE loss's target)
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def log_amplitude_spectrum(patches_BxMxP, patch_time: int, patch_size: int):
+  """log(1 + |rfft2|) of every tubelet frame and colour channel of optical patches
+  [B, M, patch_time * p * p * 3] -> [B, M, patch_time, p, p // 2 + 1, 3]: what a patch's texture
+  is (its scale and orientation) without where it is (the phase)."""
+  b, m, _ = patches_BxMxP.shape
+  x = patches_BxMxP.astype(jnp.float32).reshape(b, m, patch_time, patch_size, patch_size, -1)
+  f = jnp.fft.rfft2(x, axes=(-3, -2))
+  return jnp.log1p(jnp.sqrt(jnp.real(f) ** 2 + jnp.imag(f) ** 2 + 1e-6))
+
+
+def levels(patches_BxNxP, spec):
+  """The levels of a whole window from its patches [B, N, P]: an optical window's mean per token
+  [B, N] (where the gel is pressed, and how deep), a taxel window's mean per channel [B, C] (the
+  load on each taxel axis)."""
+  patches = patches_BxNxP.astype(jnp.float32)
+  if spec.is_optical:
+    return patches.mean(axis=-1)
+  return patches.reshape(patches.shape[0], -1, spec.channels).mean(axis=1)
+
+
+def texture(patches_BxKxP, spec) -> list:
+  """What the raw-signal baselines read the object from, without where, of the patches [B, K, P]
+  given, as a list of parts: optical, the mean over patches of each one's log amplitude spectrum
+  [B, pt * p * (p//2+1) * 3] (the texture's scale and orientation); taxel, the channel means
+  sorted within each axis (the load's distribution over taxels) and each channel's standard
+  deviation over time (vibration), [B, C] each."""
+  patches = patches_BxKxP.astype(jnp.float32)
+  b = patches.shape[0]
+  if spec.is_optical:
+    return [log_amplitude_spectrum(patches, spec.patch_time, spec.patch_size).mean(axis=1).reshape(b, -1)]
+  series = patches.reshape(b, -1, spec.channels)             # [B, time, C]
+  axes = 3 if spec.channels % 3 == 0 else 1                   # (x, y, z) per taxel, or one axis
+  by_axis = jnp.sort(series.mean(axis=1).reshape(b, -1, axes), axis=1)  # [B, taxels, axes], taxels sorted
+  return [by_axis.reshape(b, -1), series.std(axis=1)]
