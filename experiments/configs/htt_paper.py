@@ -33,6 +33,9 @@ def get_config(arg=None):
   # log amplitude spectrum; taxel: sorted channel levels and each channel's std), of the whole
   # window ("window") or of the patches the encoder saw ("visible").
   c.model.summary_texture = "none"
+  # Not in the paper (False): with the texture, an optical head also predicts the radial power
+  # spectrum of the grey image of the same patches (scales up to the whole image).
+  c.model.summary_image_power = False
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"

@@ -167,6 +167,8 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
            f"must be 'none', 'window' or 'visible', got {texture!r}")
   _require(texture == "none" or _get(cfg, "model.summary_heads"), "model.summary_texture",
            "needs model.summary_heads=True (the texture is a part of the heads' target)")
+  _require(not _get(cfg, "model.summary_image_power") or texture != "none", "model.summary_image_power",
+           "needs model.summary_texture 'window' or 'visible' (the image power is of the same patches)")
 
   batch = _int(cfg, "batch_size", 1)
   per_pair, rem = divmod(batch, len(pairs))

@@ -54,6 +54,9 @@ class ModelConfig:
   # (`summaries.texture`: spectra, sorted loads, vibration) of the whole window ("window") or
   # of the patches the encoder saw ("visible").
   summary_texture: str = "none"
+  # Not in the paper (False); with summary_texture only: an optical sensor's head also predicts
+  # the radial power spectrum of the grey image of the same patches (`summaries.image_power`).
+  summary_image_power: bool = False
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -120,22 +123,31 @@ class HTT:
     spec = self.spec(sensor)
     return Decoder(spec, self._image_size(spec), depth=self.config.decoder_depth, **self._common())
 
-  def summary_targets(self, sensor: str, patches_BxNxP, seen_BxKxP) -> list:
+  def summary_targets(self, sensor: str, patches_BxNxP, keep_BxK, seen_BxKxP) -> list:
     """What the sensor's summary head predicts, as a list of parts [B, width]: the window's
-    levels and, per `ModelConfig.summary_texture`, the texture statistics of the whole window
-    (`patches`) or of the patches the encoder saw (`seen`) (`summaries`)."""
+    levels and, per `ModelConfig.summary_texture`, the texture statistics (and, with
+    `summary_image_power`, an optical window's image power) of the whole window (`patches`) or
+    of the patches the encoder saw (`keep`: their ids, `seen`: them) (`summaries`)."""
     spec = self.spec(sensor)
     parts = [summaries.levels(patches_BxNxP, spec)]
     texture = self.config.summary_texture
-    if texture != "none":
-      parts += summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
+    if texture == "none":
+      return parts
+    parts += summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
+    if self.config.summary_image_power and spec.is_optical:
+      b, n, _ = patches_BxNxP.shape
+      visible = jnp.ones((b, n)) if texture == "window" else tokenizers.id_mask(keep_BxK, n)
+      grid = tokenizers.token_grid(spec, self.config.image_size)
+      parts.append(summaries.image_power(patches_BxNxP, visible, spec, grid))
     return parts
 
   def summary_dim(self, sensor: str) -> int:
     """Width of `summary_targets`' parts together."""
     spec = self.spec(sensor)
-    window = jax.ShapeDtypeStruct((1, self.num_tokens(sensor), spec.patch_dim()), jnp.float32)
-    parts = jax.eval_shape(functools.partial(self.summary_targets, sensor), window, window)
+    n = self.num_tokens(sensor)
+    window = jax.ShapeDtypeStruct((1, n, spec.patch_dim()), jnp.float32)
+    ids = jax.ShapeDtypeStruct((1, n), jnp.int32)
+    parts = jax.eval_shape(functools.partial(self.summary_targets, sensor), window, ids, window)
     return sum(part.shape[1] for part in parts)
 
   def summary_module(self, sensor: str) -> nn.Dense:

@@ -3,12 +3,14 @@ from its patches: its levels and, optionally, its texture statistics (float32, p
 
   levels                  where and how hard the window is pressed
   texture                 what the raw-signal baselines read the object from, without where
+  image_power             an optical window's radial power spectrum, scales beyond a patch included
   log_amplitude_spectrum  an optical patch's texture (also the spectral MAE loss's target)
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def log_amplitude_spectrum(patches_BxMxP, patch_time: int, patch_size: int):
@@ -45,3 +47,28 @@ def texture(patches_BxKxP, spec) -> list:
   axes = 3 if spec.channels % 3 == 0 else 1                   # (x, y, z) per taxel, or one axis
   by_axis = jnp.sort(series.mean(axis=1).reshape(b, -1, axes), axis=1)  # [B, taxels, axes], taxels sorted
   return [by_axis.reshape(b, -1), series.std(axis=1)]
+
+
+def _radial_bands(height: int, width: int, bands: int) -> np.ndarray:
+  """[height * (width // 2 + 1), bands]: each rfft2 frequency's share of a radial band's mean
+  (bands of equal width up to 0.5 cycles per pixel, as `raw_features.optical_features`')."""
+  radius = np.hypot(np.fft.fftfreq(height)[:, None], np.fft.rfftfreq(width)[None, :]).reshape(-1)
+  edges = np.linspace(0.0, 0.5, bands + 1)
+  member = (radius[:, None] >= edges[None, :-1]) & (radius[:, None] < edges[None, 1:])
+  return (member / member.sum(axis=0)).astype(np.float32)
+
+
+def image_power(patches_BxNxP, visible_BxN, spec, grid, bands: int = 16):
+  """The radial log power spectrum of the grey image that an optical window's patches make
+  [B, N, P] (tokens on the (time, rows, cols) `grid`; those with `visible` 0 left black), each
+  tubelet's frames averaged, then averaged over tubelets -> [B, bands]: the contact's shape at
+  every scale up to the whole image, without where it is (a patch's spectrum stops at its size)."""
+  t, rows, cols = grid
+  p = spec.patch_size
+  b = patches_BxNxP.shape[0]
+  x = patches_BxNxP.astype(jnp.float32) * visible_BxN.astype(jnp.float32)[..., None]
+  grey = x.reshape(b, t, rows, cols, spec.patch_time, p, p, -1).mean(axis=(4, 7))  # [B, t, rows, cols, p, p]
+  image = grey.transpose(0, 1, 2, 4, 3, 5).reshape(b, t, rows * p, cols * p)
+  f = jnp.fft.rfft2(image)
+  power = (jnp.real(f) ** 2 + jnp.imag(f) ** 2).reshape(b, t, -1) / (rows * p * cols * p)
+  return jnp.log1p(power @ _radial_bands(rows * p, cols * p, bands)).mean(axis=1)

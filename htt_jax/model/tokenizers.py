@@ -100,3 +100,9 @@ def drop_taxels(rng, spec: SensorSpec, patches_BxKxP, ratio: float):
 def gather_tokens(x_BxNxD, ids_BxK):
   """x[b, ids[b]] for every sample: [B, N, D], [B, K] -> [B, K, D]."""
   return jnp.take_along_axis(x_BxNxD, ids_BxK[..., None], axis=1)
+
+
+def id_mask(ids_BxK, num_tokens: int):
+  """[B, K] token ids -> [B, num_tokens] float32, 1 at the tokens named and 0 elsewhere."""
+  rows = jnp.arange(ids_BxK.shape[0])[:, None]
+  return jnp.zeros((ids_BxK.shape[0], num_tokens), jnp.float32).at[rows, ids_BxK].set(1.0)

@@ -141,7 +141,7 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
       out[sensor] += settings.spectral_weight * losses.spectral_loss(
           pred, target, spec.patch_time, spec.patch_size)
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
-      parts = model.summary_targets(sensor, patches[sensor], seen[sensor])
+      parts = model.summary_targets(sensor, patches[sensor], keep, seen[sensor])
       out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts)
   return out
 
