@@ -26,7 +26,10 @@ or, with --probe ridge (force only), a closed-form ridge with lambda chosen on t
                prenorm  mean over tokens of the last trunk block's output, before the trunk's
                         final layer norm (which sets every token's scale to one);
                embed    mean over tokens of the encoder's linear patch projection alone (before
-                        its positions and blocks): what the first layer keeps linearly.
+                        its positions and blocks): what the first layer keeps linearly;
+  target/<part> the summary heads' target parts of the whole window (`htt_jax.model.summaries`;
+               no network): levels, texture, power (optical only): what a head that fitted its
+               target perfectly would hand the probe.
 """
 
 from __future__ import annotations
@@ -50,10 +53,11 @@ from experiments.evaluation.probe.train import default_config, pool_tokens, trai
 from experiments.runtime.files import write_json_atomic
 from htt_jax.backbone import load_backbone
 from htt_jax.encode import sensor_params, single_sensor_model
-from htt_jax.model import blocks, tokenizers
+from htt_jax.model import blocks, summaries, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
 READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm", "embed")
+TARGET_PARTS = ("levels", "texture", "power")
 RIDGE_LAMBDAS = tuple(10.0 ** k for k in range(-3, 6))
 
 
@@ -101,6 +105,24 @@ def batched(fn, params, x: np.ndarray, batch: int) -> dict[str, np.ndarray]:
 def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
   """{readout: [n, F]} for model-ready windows x."""
   return batched(_readout_fn(single_sensor_model(model, sensor), sensor), sensor_params(params, sensor), x, batch)
+
+
+@functools.lru_cache(maxsize=8)
+def _target_fn(spec, image_size: int | None):
+  def fn(_, x):
+    patches = tokenizers.patchify(spec, x)
+    out = {"levels": summaries.levels(patches, spec),
+           "texture": jnp.concatenate(summaries.texture(patches, spec), axis=-1)}
+    if spec.is_optical:
+      grid = tokenizers.token_grid(spec, image_size)
+      out["power"] = summaries.image_power(patches, jnp.ones(patches.shape[:2]), spec, grid)
+    return out
+  return jax.jit(fn)
+
+
+def target_parts(spec, image_size: int | None, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
+  """{part: [n, F]}: the summary heads' target parts of model-ready windows x, every token seen."""
+  return batched(_target_fn(spec, image_size if spec.is_optical else None), None, x, batch)
 
 
 def _mean_abs_error(pred, y):
@@ -159,7 +181,8 @@ def probe_features(data: TaskData, feats: dict[str, np.ndarray], seeds, probe: s
 
 
 def feature_set_names() -> list[str]:
-  return ["raw_stored", "raw_input", "raw_channels"] + [f"{n}/{r}" for n in ("backbone", "random") for r in READOUTS]
+  return (["raw_stored", "raw_input", "raw_channels"] + [f"target/{p}" for p in TARGET_PARTS]
+          + [f"{n}/{r}" for n in ("backbone", "random") for r in READOUTS])
 
 
 def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, random_inits: int = 1,
@@ -192,6 +215,10 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
                               for k, f in folds.items()}
       if "raw_channels" in wanted:
         feats["raw_channels"] = {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}
+      if any(name.startswith("target/") for name in wanted):
+        per_fold = {k: target_parts(spec, bb.model.config.image_size, f.x) for k, f in folds.items()}
+        for part in per_fold["train"]:
+          feats[f"target/{part}"] = {k: v[part] for k, v in per_fold.items()}
       def add_readouts(kind: str, net: str, params):  # kind: backbone / random; net names the features
         per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
         for r in READOUTS:
@@ -206,6 +233,8 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
                        probes.scratch_params(probes.scratch_model(bb.model.config, spec), i))
       res = {}
       for name in wanted:
+        if name.startswith("target/") and name not in feats:
+          continue  # target/power of a taxel sensor: no image
         if not name.startswith("random/"):
           res[name] = probe_features(data, feats[name], seeds, probe)
           continue

@@ -164,3 +164,28 @@ def test_ridge_classify_separates_separable_classes_and_picks_lambda_on_val():
   noise = rng.integers(0, 4, size=400)  # labels unrelated to the features: no fit beats chance much
   pred, _ = readout.ridge_classify(f[:250], noise[:250], f[250:300], noise[250:300], f[300:], 4)
   assert np.mean(pred == noise[300:]) < 0.45
+
+
+def test_target_parts_are_the_summary_heads_targets_of_the_whole_window():
+  import dataclasses
+
+  import jax.numpy as jnp
+  import numpy as np
+
+  from experiments.configs import htt_tiny
+  from htt_jax.model import tokenizers
+  from htt_jax.model.htt import HTT, ModelConfig, all_ids
+  cfg = htt_tiny.get_config()
+  config = dataclasses.replace(ModelConfig.from_config(cfg.model), summary_heads=True,
+                               summary_texture="visible", summary_image_power=True)
+  model = HTT.create(config, cfg.sensors, cfg.pairs)
+  for sensor in ("gsmini", "xela"):
+    spec = model.spec(sensor)
+    x = np.random.default_rng(0).normal(size=(3,) + model.window_shape(sensor)).astype(np.float32)
+    parts = readout.target_parts(spec, config.image_size, x, batch=2)
+    patches = tokenizers.patchify(spec, jnp.asarray(x))
+    expected = model.summary_targets(sensor, patches, all_ids(3, patches.shape[1]), patches)
+    names = ["levels", "texture", "power"] if spec.is_optical else ["levels", "texture"]
+    assert sorted(parts) == sorted(names)
+    got = np.concatenate([parts[k] for k in names], axis=1)
+    np.testing.assert_allclose(got, np.concatenate([np.asarray(e) for e in expected], axis=1), rtol=1e-5, atol=1e-5)
