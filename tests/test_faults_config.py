@@ -129,13 +129,14 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
   del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
   del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
+  del saved["mae_summary_standardise"]
   del saved["model"]["summary_texture"], saved["model"]["summary_image_power"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   cfg = read_workdir_config(tmp_path)
   validate(cfg, num_devices=1, process_count=1)
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
   assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0} and cfg.mae_taxel_drop == 0.0
-  assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none"
+  assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none" and cfg.mae_summary_standardise is False
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 

@@ -217,6 +217,24 @@ def test_summary_texture_forgets_where_the_texture_and_the_load_are():
   np.testing.assert_allclose(sorted_levels.reshape(2, -1, 3), np.sort(levels, axis=1), rtol=1e-5, atol=1e-6)
 
 
+def test_standardised_summary_loss_is_each_values_unexplained_variance_and_blind_to_its_scale():
+  rng = np.random.default_rng(0)
+  part = rng.normal(size=(32, 6)).astype(np.float32) * np.array([1, 1, 1, 1, 100, 0.01], np.float32)
+  pred = part + rng.normal(size=part.shape).astype(np.float32) * part.std(0)
+  var = part.var(0)
+  expected = np.mean((pred - part) ** 2 / (var + 0.01 * var.mean() + 1e-8))
+  got = losses.summary_loss(jnp.asarray(pred), [jnp.asarray(part)], standardise=True)
+  np.testing.assert_allclose(float(got), expected, rtol=1e-5)
+  scale = np.float32(7.0)  # the part's unit changed: the same loss
+  rescaled = losses.summary_loss(jnp.asarray(pred * scale), [jnp.asarray(part * scale)], standardise=True)
+  np.testing.assert_allclose(float(rescaled), float(got), rtol=1e-3)
+  plain = losses.summary_loss(jnp.asarray(pred), [jnp.asarray(part)])
+  np.testing.assert_allclose(float(plain), np.mean((pred - part) ** 2), rtol=1e-5)
+  g = jax.grad(lambda q: losses.summary_loss(q, [jnp.asarray(part)], standardise=True))(jnp.asarray(pred))
+  np.testing.assert_allclose(np.asarray(g), 2 * (pred - part) / (var + 0.01 * var.mean() + 1e-8) / part.size,
+                             rtol=1e-4, atol=1e-7)
+
+
 def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tokens():
   from htt_jax import sensors
   rng = np.random.default_rng(0)
@@ -239,15 +257,17 @@ def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tok
   assert not np.allclose(some, power, atol=1e-2)
 
 
-@pytest.mark.parametrize("texture,image_power", [("window", False), ("visible", False), ("visible", True)])
-def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture, image_power):
+@pytest.mark.parametrize("texture,image_power,standardise", [
+    ("window", False, False), ("visible", False, False), ("visible", True, False), ("visible", False, True)])
+def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture, image_power,
+                                                                               standardise):
   _, model, params, x = setup
   textured = _with(model, summary_heads=True, summary_texture=texture, summary_image_power=image_power)
   levels_only = _with(textured, summary_texture="none")
   p = textured.init(jax.random.key(0))
   rng = jax.random.key(3)
   plain = ts.mae_losses(model, params, x, rng)
-  summed = ts.mae_losses(textured, p, x, rng)
+  summed = ts.mae_losses(textured, p, x, rng, ts.MaeSettings(summary_standardise=standardise))
   for sensor in plain:
     spec = model.spec(sensor)
     patches, keep, _, z = _mae_pass(model, params, x, rng, sensor)
@@ -262,7 +282,8 @@ def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(s
     assert levels_only.summary_dim(sensor) == parts[0].shape[1]
     term, start = 0.0, 0
     for part in parts:
-      term += float(jnp.mean((pred[:, start:start + part.shape[1]] - part) ** 2))
+      var = part.var(axis=0) + 0.01 * part.var(axis=0).mean() + 1e-8 if standardise else 1.0
+      term += float(jnp.mean((pred[:, start:start + part.shape[1]] - part) ** 2 / var))
       start += part.shape[1]
     np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + term, rtol=1e-4)
 

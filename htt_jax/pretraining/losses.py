@@ -3,6 +3,7 @@ and a phase-blind spectral reconstruction term for optical patches (not in the p
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from htt_jax.model.summaries import log_amplitude_spectrum
@@ -37,12 +38,20 @@ def spectral_loss(pred_BxMxP, target_patches_BxMxP, patch_time: int, patch_size:
   return jnp.mean(diff * diff)
 
 
-def summary_loss(pred_BxS, parts) -> jnp.ndarray:
-  """Sum over parts of the MSE between the head's slice for that part and the part."""
+def summary_loss(pred_BxS, parts, *, standardise: bool = False) -> jnp.ndarray:
+  """Sum over parts of the MSE between the head's slice for that part and the part. standardise:
+  each value's squared error divided by its variance over the batch (floored at 1 % of the
+  part's mean variance), so the loss is the fraction of each value's variance the head leaves
+  unexplained, and a part's small-variance values count as much as its large ones (as they do
+  for a linear probe, which standardises its features)."""
   total, start = 0.0, 0
   for part in parts:
     diff = pred_BxS[:, start:start + part.shape[1]].astype(jnp.float32) - part
-    total += jnp.mean(diff * diff)
+    err = diff * diff
+    if standardise:
+      var = jax.lax.stop_gradient(part.var(axis=0))
+      err = err / (var + 0.01 * var.mean() + 1e-8)
+    total += jnp.mean(err)
     start += part.shape[1]
   return total
 

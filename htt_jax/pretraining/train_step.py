@@ -87,17 +87,21 @@ class MaeSettings:
   spectral_weight: weight of `losses.spectral_loss` added to each optical sensor's pixel MAE loss
     (its log amplitude spectrum of the predicted against the target patches). 0 (the paper):
     the pixel loss alone.
+  summary_standardise: the summary heads' loss per target value relative to that value's
+    variance over the batch (`losses.summary_loss(standardise=True)`); False: the plain MSE.
   """
 
   norm_pix_families: tuple[str, ...] = ("optical", "taxel")
   tube_masking: bool = False
   taxel_drop: float = 0.0
   spectral_weight: float = 0.0
+  summary_standardise: bool = False
 
   @classmethod
   def from_config(cls, config) -> "MaeSettings":
     return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking),
-               float(config.mae_taxel_drop), float(config.mae_spectral_weight))
+               float(config.mae_taxel_drop), float(config.mae_spectral_weight),
+               bool(config.mae_summary_standardise))
 
   def norm_pix(self, spec) -> bool:
     return spec.family in self.norm_pix_families
@@ -142,7 +146,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
           pred, target, spec.patch_time, spec.patch_size)
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
       parts = model.summary_targets(sensor, patches[sensor], keep, seen[sensor])
-      out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts)
+      out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts,
+                                         standardise=settings.summary_standardise)
   return out
 
 
@@ -207,8 +212,8 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
-  mae_taxel_drop, mae_spectral_weight, align_weight_max, align_hold_steps, align_ramp_steps,
-  align_target_from_full_pass, skip_align_when_off).
+  mae_taxel_drop, mae_spectral_weight, mae_summary_standardise, align_weight_max, align_hold_steps,
+  align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
   the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
