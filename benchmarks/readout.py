@@ -27,6 +27,9 @@ or, with --probe ridge (force only), a closed-form ridge with lambda chosen on t
                         final layer norm (which sets every token's scale to one);
                embed    mean over tokens of the encoder's linear patch projection alone (before
                         its positions and blocks): what the first layer keeps linearly;
+               masked   as in pretraining: only the tokens an MAE mask leaves (the sensor's
+                        mae_mask_ratio) through E_i and T, mean-pooled, averaged over 4 masks
+                        (fixed draws): does the trunk pool what it was trained on better?
   target/<part> the summary heads' target parts of the whole window (`htt_jax.model.summaries`;
                no network): levels, texture, power (optical only): what a head that fitted its
                target perfectly would hand the probe.
@@ -56,7 +59,8 @@ from htt_jax.encode import sensor_params, single_sensor_model
 from htt_jax.model import blocks, summaries, tokenizers
 from htt_jax.model.htt import HTT, all_ids
 
-READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm", "embed")
+READOUTS = ("mean", "max", "meanmax", "meanstd", "encoder", "prenorm", "embed", "masked")
+MASKED_DRAWS = 4
 TARGET_PARTS = ("levels", "texture", "power")
 RIDGE_LAMBDAS = tuple(10.0 ** k for k in range(-3, 6))
 
@@ -85,8 +89,22 @@ def _readout_fn(model: HTT, sensor: str):
     mean, mx = z.mean(1), z.max(1)
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
             "meanstd": pool_tokens(z, "meanstd"), "encoder": t["enc"].mean(1),
-            "prenorm": t[f"t{model.config.trunk_depth - 1}"].mean(1), "embed": t["embed"].mean(1)}
+            "prenorm": t[f"t{model.config.trunk_depth - 1}"].mean(1), "embed": t["embed"].mean(1),
+            "masked": masked_pool(model, params, sensor, x)}
   return jax.jit(fn)
+
+
+def masked_pool(model: HTT, params, sensor: str, x, draws: int = MASKED_DRAWS):
+  """[B, D]: mean over `draws` fixed MAE masks of the mean of T(E_i(visible tokens))."""
+  spec = model.spec(sensor)
+  patches = tokenizers.patchify(spec, x)
+  b, n, _ = patches.shape
+  pooled = []
+  for k in range(draws):
+    keep, _ = tokenizers.random_masking(jax.random.key(k), b, n, spec.mae_mask_ratio)
+    z = model.trunk(params, model.encode_tokens(params, sensor, tokenizers.gather_tokens(patches, keep), keep))
+    pooled.append(z.astype(jnp.float32).mean(1))
+  return jnp.mean(jnp.stack(pooled), axis=0)
 
 
 def batched(fn, params, x: np.ndarray, batch: int) -> dict[str, np.ndarray]:

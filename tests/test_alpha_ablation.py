@@ -189,3 +189,30 @@ def test_target_parts_are_the_summary_heads_targets_of_the_whole_window():
     assert sorted(parts) == sorted(names)
     got = np.concatenate([parts[k] for k in names], axis=1)
     np.testing.assert_allclose(got, np.concatenate([np.asarray(e) for e in expected], axis=1), rtol=1e-5, atol=1e-5)
+
+
+def test_masked_readout_pools_only_the_tokens_its_masks_keep(tiny_dataset, tmp_path):
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from htt_jax.backbone import load_backbone
+  from htt_jax.encode import sensor_params, single_sensor_model
+  from htt_jax.model import tokenizers
+  from tests.test_encode import make_backbone
+  make_backbone(tiny_dataset, tmp_path / "bb")
+  bb = load_backbone(tmp_path / "bb")
+  model, params, spec = single_sensor_model(bb.model, "xela"), sensor_params(bb.params, "xela"), bb.model.spec("xela")
+  x = np.random.default_rng(0).normal(size=(2,) + bb.model.window_shape("xela")).astype(np.float32)
+  pooled = readout.masked_pool(model, params, "xela", jnp.asarray(x), draws=1)
+  patches = np.asarray(tokenizers.patchify(spec, jnp.asarray(x)))
+  keep, _ = tokenizers.random_masking(jax.random.key(0), 2, patches.shape[1], spec.mae_mask_ratio)
+  kept = np.zeros(patches.shape[:2], bool)
+  kept[np.arange(2)[:, None], np.asarray(keep)] = True
+  for change, same in ((~kept, True), (kept, False)):
+    other = patches.copy()
+    other[change] += 3.0
+    x2 = tokenizers.unpatchify(spec, jnp.asarray(other), x.shape[1:])
+    moved = readout.masked_pool(model, params, "xela", x2, draws=1)
+    assert np.allclose(moved, pooled, atol=1e-5) == same
+  assert readout.readouts(bb.model, bb.params, "xela", x, batch=2)["masked"].shape == pooled.shape

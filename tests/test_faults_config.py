@@ -97,6 +97,7 @@ IMPOSSIBLE = {
     "data.stream_cache_mib": [-1, 1.5],
     "data.augment": ["mixup", ""],
     "mae_spectral_weight": [-1.0, math.nan],
+    "mae_summary_weight": [-0.5, math.inf],
     "data.preset": ["huge"],  # data.root is empty in the tiny config: the preset is used
     "sensors": [["xela", "nope", "tac02", "gsmini"], [], ["xela", "xela", "tac02", "gsmini"]],
     "pairs": [[], [["xela", "xela"]], [["xela", "nope"]], [["xela", "dtact9", "gsmini"]],
@@ -129,7 +130,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
   del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
   del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
-  del saved["mae_summary_standardise"]
+  del saved["mae_summary_standardise"], saved["mae_summary_weight"]
   del saved["model"]["summary_texture"], saved["model"]["summary_image_power"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   cfg = read_workdir_config(tmp_path)
@@ -137,6 +138,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
   assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0} and cfg.mae_taxel_drop == 0.0
   assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none" and cfg.mae_summary_standardise is False
+  assert cfg.mae_summary_weight == 1.0
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 

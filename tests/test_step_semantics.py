@@ -257,17 +257,19 @@ def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tok
   assert not np.allclose(some, power, atol=1e-2)
 
 
-@pytest.mark.parametrize("texture,image_power,standardise", [
-    ("window", False, False), ("visible", False, False), ("visible", True, False), ("visible", False, True)])
+@pytest.mark.parametrize("texture,image_power,standardise,weight", [
+    ("window", False, False, 1.0), ("visible", False, False, 1.0), ("visible", True, False, 1.0),
+    ("visible", False, True, 0.3)])
 def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture, image_power,
-                                                                               standardise):
+                                                                               standardise, weight):
   _, model, params, x = setup
   textured = _with(model, summary_heads=True, summary_texture=texture, summary_image_power=image_power)
   levels_only = _with(textured, summary_texture="none")
   p = textured.init(jax.random.key(0))
   rng = jax.random.key(3)
   plain = ts.mae_losses(model, params, x, rng)
-  summed = ts.mae_losses(textured, p, x, rng, ts.MaeSettings(summary_standardise=standardise))
+  summed = ts.mae_losses(textured, p, x, rng, ts.MaeSettings(summary_standardise=standardise,
+                                                              summary_weight=weight))
   for sensor in plain:
     spec = model.spec(sensor)
     patches, keep, _, z = _mae_pass(model, params, x, rng, sensor)
@@ -285,7 +287,7 @@ def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(s
       var = part.var(axis=0) + 0.01 * part.var(axis=0).mean() + 1e-8 if standardise else 1.0
       term += float(jnp.mean((pred[:, start:start + part.shape[1]] - part) ** 2 / var))
       start += part.shape[1]
-    np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + term, rtol=1e-4)
+    np.testing.assert_allclose(float(summed[sensor]), float(plain[sensor]) + weight * term, rtol=1e-4)
 
 
 def test_visible_target_tokens_ignore_masked_values(setup):

@@ -69,6 +69,8 @@ def get_config(arg=None):
   # Not in the paper (False): the summary heads' (model.summary_heads) loss per target value
   # relative to its variance over the batch, not the plain MSE (`losses.summary_loss`).
   c.mae_summary_standardise = False
+  # Not in the paper (1.0): the summary heads' loss's weight against the reconstruction's.
+  c.mae_summary_weight = 1.0
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
   # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a
   # ratio in (0, 1) here masks that fraction instead for MAE (0: the registry's).

@@ -195,6 +195,7 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
     _float(cfg, f"mae_mask_ratio.{family}", 0.0, 1.0, high_open=True)
   _float(cfg, "mae_taxel_drop", 0.0, 1.0, high_open=True)
   _float(cfg, "mae_spectral_weight", 0.0)
+  _float(cfg, "mae_summary_weight", 0.0)
   _float(cfg, "align_weight_max", 0.0)
   _int(cfg, "align_hold_steps", 0)
   _int(cfg, "align_ramp_steps", 0)

@@ -89,6 +89,7 @@ class MaeSettings:
     the pixel loss alone.
   summary_standardise: the summary heads' loss per target value relative to that value's
     variance over the batch (`losses.summary_loss(standardise=True)`); False: the plain MSE.
+  summary_weight: the summary heads' loss's weight against the reconstruction's (1).
   """
 
   norm_pix_families: tuple[str, ...] = ("optical", "taxel")
@@ -96,12 +97,13 @@ class MaeSettings:
   taxel_drop: float = 0.0
   spectral_weight: float = 0.0
   summary_standardise: bool = False
+  summary_weight: float = 1.0
 
   @classmethod
   def from_config(cls, config) -> "MaeSettings":
     return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking),
                float(config.mae_taxel_drop), float(config.mae_spectral_weight),
-               bool(config.mae_summary_standardise))
+               bool(config.mae_summary_standardise), float(config.mae_summary_weight))
 
   def norm_pix(self, spec) -> bool:
     return spec.family in self.norm_pix_families
@@ -146,8 +148,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
           pred, target, spec.patch_time, spec.patch_size)
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
       parts = model.summary_targets(sensor, patches[sensor], keep, seen[sensor])
-      out[sensor] += losses.summary_loss(model.summarize(params, sensor, z_v[sensor]), parts,
-                                         standardise=settings.summary_standardise)
+      out[sensor] += settings.summary_weight * losses.summary_loss(
+          model.summarize(params, sensor, z_v[sensor]), parts, standardise=settings.summary_standardise)
   return out
 
 
@@ -212,7 +214,8 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
   """Returns the pure `train_step(state, batch, rng) -> (state, metrics)` (not yet jitted).
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
-  mae_taxel_drop, mae_spectral_weight, mae_summary_standardise, align_weight_max, align_hold_steps,
+  mae_taxel_drop, mae_spectral_weight, mae_summary_standardise, mae_summary_weight,
+  align_weight_max, align_hold_steps,
   align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
