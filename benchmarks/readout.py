@@ -82,7 +82,7 @@ def depth_tokens(model: HTT, params, sensor: str, x) -> dict:
 
 
 @functools.lru_cache(maxsize=8)
-def _readout_fn(model: HTT, sensor: str):
+def _readout_fn(model: HTT, sensor: str, masked: bool):
   def fn(params, x):
     t = depth_tokens(model, params, sensor, x)
     z = t["final"]
@@ -90,7 +90,7 @@ def _readout_fn(model: HTT, sensor: str):
     return {"mean": mean, "max": mx, "meanmax": jnp.concatenate([mean, mx], -1),
             "meanstd": pool_tokens(z, "meanstd"), "encoder": t["enc"].mean(1),
             "prenorm": t[f"t{model.config.trunk_depth - 1}"].mean(1), "embed": t["embed"].mean(1),
-            "masked": masked_pool(model, params, sensor, x)}
+            **({"masked": masked_pool(model, params, sensor, x)} if masked else {})}
   return jax.jit(fn)
 
 
@@ -120,9 +120,11 @@ def batched(fn, params, x: np.ndarray, batch: int) -> dict[str, np.ndarray]:
   return {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
 
 
-def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128) -> dict[str, np.ndarray]:
-  """{readout: [n, F]} for model-ready windows x."""
-  return batched(_readout_fn(single_sensor_model(model, sensor), sensor), sensor_params(params, sensor), x, batch)
+def readouts(model: HTT, params, sensor: str, x: np.ndarray, batch: int = 128,
+             masked: bool = False) -> dict[str, np.ndarray]:
+  """{readout: [n, F]} for model-ready windows x ("masked", 4 more trunk passes, if asked)."""
+  fn = _readout_fn(single_sensor_model(model, sensor), sensor, masked)
+  return batched(fn, sensor_params(params, sensor), x, batch)
 
 
 @functools.lru_cache(maxsize=8)
@@ -238,7 +240,8 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
         for part in per_fold["train"]:
           feats[f"target/{part}"] = {k: v[part] for k, v in per_fold.items()}
       def add_readouts(kind: str, net: str, params):  # kind: backbone / random; net names the features
-        per_fold = {k: readouts(bb.model, params, sensor, f.x) for k, f in folds.items()}
+        masked = f"{kind}/masked" in wanted
+        per_fold = {k: readouts(bb.model, params, sensor, f.x, masked=masked) for k, f in folds.items()}
         for r in READOUTS:
           if f"{kind}/{r}" in wanted:
             feats[f"{net}/{r}"] = {k: v[r] for k, v in per_fold.items()}

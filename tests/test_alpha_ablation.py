@@ -215,4 +215,5 @@ def test_masked_readout_pools_only_the_tokens_its_masks_keep(tiny_dataset, tmp_p
     x2 = tokenizers.unpatchify(spec, jnp.asarray(other), x.shape[1:])
     moved = readout.masked_pool(model, params, "xela", x2, draws=1)
     assert np.allclose(moved, pooled, atol=1e-5) == same
-  assert readout.readouts(bb.model, bb.params, "xela", x, batch=2)["masked"].shape == pooled.shape
+  assert readout.readouts(bb.model, bb.params, "xela", x, batch=2, masked=True)["masked"].shape == pooled.shape
+  assert "masked" not in readout.readouts(bb.model, bb.params, "xela", x, batch=2)

@@ -1,5 +1,6 @@
 """What the summary heads (`ModelConfig.summary_heads`, not in the paper) predict of a window,
-from its patches: its levels and, optionally, its texture statistics (float32, pure jnp).
+from its patches: its levels and, optionally, its texture statistics and image power (float32,
+pure jnp).
 
   levels                  where and how hard the window is pressed
   texture                 what the raw-signal baselines read the object from, without where

@@ -121,8 +121,9 @@ def mae_masks(model: HTT, sensor: str, rng, batch: int, settings: MaeSettings = 
 def mae_losses(model: HTT, params, x_by_sensor, rng,
                settings: MaeSettings = MaeSettings()) -> dict[str, jax.Array]:
   """Eq. (1): per-sensor masked reconstruction loss (masking and target per `settings`), plus,
-  when the model has summary heads, the MSE of each sensor's head against each part of its
-  `HTT.summary_targets`: the window's levels and, per `ModelConfig.summary_texture`, the
+  when the model has summary heads, `summary_weight` times the MSE (or, with
+  `summary_standardise`, the unexplained variance) of each sensor's head against each part of
+  its `HTT.summary_targets`: the window's levels and, per `ModelConfig.summary_texture`, the
   texture statistics of the whole window or of the patches the encoder saw."""
   patches, ids, seen, visible = {}, {}, {}, {}
   for sensor, x in x_by_sensor.items():
@@ -215,8 +216,8 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
   mae_taxel_drop, mae_spectral_weight, mae_summary_standardise, mae_summary_weight,
-  align_weight_max, align_hold_steps,
-  align_ramp_steps, align_target_from_full_pass, skip_align_when_off).
+  align_weight_max, align_hold_steps, align_ramp_steps, align_target_from_full_pass,
+  skip_align_when_off).
 
   The gradient of L = L_MAE + alpha_t * L_Align is formed as grad(L_MAE) + grad(alpha_t * L_Align),
   the second inside `lax.cond(alpha_t > 0, ...)` when skip_align_when_off. Differentiating
