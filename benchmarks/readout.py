@@ -134,8 +134,7 @@ def _target_fn(spec, image_size: int | None):
     out = {"levels": summaries.levels(patches, spec),
            "texture": jnp.concatenate(summaries.texture(patches, spec), axis=-1)}
     if spec.is_optical:
-      grid = tokenizers.token_grid(spec, image_size)
-      out["power"] = summaries.image_power(patches, jnp.ones(patches.shape[:2]), spec, grid)
+      out["power"] = summaries.image_power(patches, spec, image_size)
     return out
   return jax.jit(fn)
 

@@ -239,21 +239,20 @@ def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tok
   from htt_jax import sensors
   rng = np.random.default_rng(0)
   spec = sensors.get("gsmini")
-  grid = tokenizers.token_grid(spec, 32)  # (time, 2, 2)
+  size = 32  # 2 x 2 patches per frame
   video = rng.normal(size=(2, spec.frames_per_window, 32, 32, 3)).astype(np.float32)
   patches = tokenizers.patchify(spec, jnp.asarray(video))
-  every = jnp.ones(patches.shape[:2])
-  power = summaries.image_power(patches, every, spec, grid)
+  power = summaries.image_power(patches, spec, size)
   assert power.shape == (2, 16) and np.all(np.isfinite(power))
   moved = tokenizers.patchify(spec, jnp.asarray(np.roll(video, (3, 5), axis=(2, 3))))
-  np.testing.assert_allclose(summaries.image_power(moved, every, spec, grid), power, rtol=1e-4, atol=1e-5)
-  assert not np.allclose(summaries.image_power(2 * patches, every, spec, grid), power, atol=1e-2)
+  np.testing.assert_allclose(summaries.image_power(moved, spec, size), power, rtol=1e-4, atol=1e-5)
+  assert not np.allclose(summaries.image_power(2 * patches, spec, size), power, atol=1e-2)
   visible = tokenizers.id_mask(jnp.asarray([[0, 2], [1, 3]]), patches.shape[1])
   np.testing.assert_array_equal(visible.sum(axis=1), [2, 2])
-  some = summaries.image_power(patches, visible, spec, grid)
+  some = summaries.image_power(patches, spec, size, visible)
   hidden = np.asarray(patches).copy()
   hidden[np.asarray(visible) == 0] *= 5.0  # what the encoder did not see
-  np.testing.assert_allclose(summaries.image_power(jnp.asarray(hidden), visible, spec, grid), some, rtol=1e-5)
+  np.testing.assert_allclose(summaries.image_power(jnp.asarray(hidden), spec, size, visible), some, rtol=1e-5)
   assert not np.allclose(some, power, atol=1e-2)
 
 
@@ -277,9 +276,8 @@ def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(s
     source = patches if texture == "window" else tokenizers.gather_tokens(patches, keep)
     parts = [summaries.levels(patches, spec)] + summaries.texture(source, spec)
     if image_power and spec.is_optical:
-      visible = jnp.ones(patches.shape[:2]) if texture == "window" else tokenizers.id_mask(keep, patches.shape[1])
-      grid = tokenizers.token_grid(spec, model.config.image_size)
-      parts.append(summaries.image_power(patches, visible, spec, grid))
+      visible = None if texture == "window" else tokenizers.id_mask(keep, patches.shape[1])
+      parts.append(summaries.image_power(patches, spec, model.config.image_size, visible))
     assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == pred.shape[1]
     assert levels_only.summary_dim(sensor) == parts[0].shape[1]
     term, start = 0.0, 0

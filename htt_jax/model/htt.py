@@ -135,10 +135,8 @@ class HTT:
       return parts
     parts += summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
     if self.config.summary_image_power and spec.is_optical:
-      b, n, _ = patches_BxNxP.shape
-      visible = jnp.ones((b, n)) if texture == "window" else tokenizers.id_mask(keep_BxK, n)
-      grid = tokenizers.token_grid(spec, self.config.image_size)
-      parts.append(summaries.image_power(patches_BxNxP, visible, spec, grid))
+      visible = None if texture == "window" else tokenizers.id_mask(keep_BxK, patches_BxNxP.shape[1])
+      parts.append(summaries.image_power(patches_BxNxP, spec, self.config.image_size, visible))
     return parts
 
   def summary_dim(self, sensor: str) -> int:

@@ -13,6 +13,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from htt_jax.model import tokenizers
+
 
 def log_amplitude_spectrum(patches_BxMxP, patch_time: int, patch_size: int):
   """log(1 + |rfft2|) of every tubelet frame and colour channel of optical patches
@@ -59,15 +61,17 @@ def _radial_bands(height: int, width: int, bands: int) -> np.ndarray:
   return (member / member.sum(axis=0)).astype(np.float32)
 
 
-def image_power(patches_BxNxP, visible_BxN, spec, grid, bands: int = 16):
+def image_power(patches_BxNxP, spec, image_size: int, visible_BxN=None, bands: int = 16):
   """The radial log power spectrum of the grey image that an optical window's patches make
-  [B, N, P] (tokens on the (time, rows, cols) `grid`; those with `visible` 0 left black), each
-  tubelet's frames averaged, then averaged over tubelets -> [B, bands]: the contact's shape at
-  every scale up to the whole image, without where it is (a patch's spectrum stops at its size)."""
-  t, rows, cols = grid
+  [B, N, P] (all of them, or those with `visible` 1, the others left black), each tubelet's
+  frames averaged, then averaged over tubelets -> [B, bands]: the contact's shape at every scale
+  up to the whole image, without where it is (a patch's spectrum stops at its size)."""
+  t, rows, cols = tokenizers.token_grid(spec, image_size)
   p = spec.patch_size
   b = patches_BxNxP.shape[0]
-  x = patches_BxNxP.astype(jnp.float32) * visible_BxN.astype(jnp.float32)[..., None]
+  x = patches_BxNxP.astype(jnp.float32)
+  if visible_BxN is not None:
+    x = x * visible_BxN.astype(jnp.float32)[..., None]
   grey = x.reshape(b, t, rows, cols, spec.patch_time, p, p, -1).mean(axis=(4, 7))  # [B, t, rows, cols, p, p]
   image = grey.transpose(0, 1, 2, 4, 3, 5).reshape(b, t, rows * p, cols * p)
   f = jnp.fft.rfft2(image)
