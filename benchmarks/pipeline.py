@@ -39,7 +39,7 @@ from htt_jax import sensors
 # preset -> (global batch in paired samples, optical image_size, buffered batches per process,
 #            stored optical frame (H, W) of the simulator preset that config trains on)
 PRESETS = {
-    "cpu": (64, 64, 4, (96, 128)),  # experiments/configs/htt_cpu.py on HPT-sim "small"
+    "cpu": (64, 64, 4, (96, 128)),  # experiments/configs/htt_cpu.py as it was to session 17 (64 px)
     "paper": (256, 224, 2, (240, 320)),  # htt_paper.py (appendix: 256 paired, 224 px), "large"
     "cpu-at-240x320": (64, 64, 4, (240, 320)),  # CPU-default model fed full-size frames
 }

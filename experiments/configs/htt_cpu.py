@@ -1,8 +1,8 @@
-"""CPU default: the paper's design scaled to pretrain a useful backbone on 2 cores in ~10 minutes.
+"""CPU default: the paper's design scaled to pretrain a useful backbone on 2 cores in ~20 minutes.
 
 Same sensors, pairs, D = 192 with 3 heads, mask ratios and optimiser as htt_paper.py; smaller
-images (64 px: 2 x 16 tubelets of 16 x 16 patches = 32 optical tokens) and shallower stacks so a
-step of 64 paired samples takes well under a second; the MAE target, learning rate and
+images (96 px: 2 x 36 tubelets of 16 x 16 patches = 72 optical tokens) and shallower stacks so a
+step of 64 paired samples takes about a second; the image size, MAE target, learning rate and
 alignment schedule depart from the paper where issue 18 measured it pays (below). See
 BUILD_NOTES.md.
 """
@@ -13,7 +13,12 @@ from experiments.configs import htt_paper
 def get_config(arg=None):
   del arg
   c = htt_paper.get_config()
-  c.model.image_size = 64
+  # 96 px, not 64 (E24, 3 seeds): the small store's 72 x 96 frames without the 96 -> 64
+  # downsampling, and 72 optical tokens instead of 32 (MAE leaves 18 visible, not 8). Linear
+  # mean-pool classification over random weights of the same size: 9DTact +8.6 points (64 px:
+  # +4.8), GSMini +14.0 (+11.3), Xela +3.9 (+3.3), TAC-02 +5.0 (+6.1); force better than random
+  # weights on all four. Cost: 1.9x the step in both phases (the job ~twice as long).
+  c.model.image_size = 96
   c.model.optical_encoder_depth = 2
   c.model.taxel_encoder_depth = 1
   c.model.trunk_depth = 4
@@ -24,8 +29,8 @@ def get_config(arg=None):
   # (+0.07 / +0.13 / +0.39 N) and to within 0.10 N of them on 9DTact (was 0.28 N worse);
   # classification moved -2.0 to +2.5 points.
   c.model.summary_heads = True
-  # ... and they also predict the texture statistics of the patches the encoder saw (E19b, 3
-  # seeds, linear mean-pool gap over random weights): classification +3.3 / +6.1 / +4.8 / +11.3
+  # ... and they also predict the texture statistics of the patches the encoder saw (E19b at
+  # 64 px, 3 seeds, linear mean-pool gap over random weights): classification +3.3 / +6.1 / +4.8 / +11.3
   # points (Xela / TAC-02 / 9DTact / GSMini; levels only: +4.5 / +3.9 / +4.9 / +4.1), force
   # better than random weights on all four (+0.16 / +0.13 / +0.08 / +0.24 N).
   c.model.summary_texture = "visible"
@@ -36,7 +41,7 @@ def get_config(arg=None):
   # - peak lr 1e-3 (E6) and more MAE steps: 1,800 MAE-only steps put optical classification
   #   +8 (9DTact) / +7 (GSMini) points above random weights over 3 seeds, +2 / +3 at 450 (E9, E6);
   # - alignment only in a short last phase: late alignment read out as MAE alone did (E10), and
-  #   a step with alpha > 0 costs 2.6 steps at alpha = 0, so the run stays near 10 minutes.
+  #   a step with alpha > 0 costs 2.6 steps at alpha = 0, so the run stays short (~10 min at 64 px).
   c.mae_norm_pix_families = ()
   c.optim.peak_lr = 1e-3
   c.total_steps = 1500
