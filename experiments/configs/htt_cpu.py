@@ -1,4 +1,4 @@
-"""CPU default: the paper's design scaled to pretrain a useful backbone on 2 cores in ~20 minutes.
+"""CPU default: the paper's design scaled to pretrain a useful backbone on 2 cores (about twice the 64-px job's 10 min).
 
 Same sensors, pairs, D = 192 with 3 heads, mask ratios and optimiser as htt_paper.py; smaller
 images (96 px: 2 x 36 tubelets of 16 x 16 patches = 72 optical tokens) and shallower stacks so a
