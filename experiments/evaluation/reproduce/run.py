@@ -82,10 +82,12 @@ class Scale:
     return cfg
 
 
-# CPU budget (2 idle cores, 56 min in all in session 14; figures in BUILD_NOTES): pretraining MAE
+# CPU budget (2 idle cores, 56 min in all in session 14, with htt_cpu at 64 px; at today's 96 px
+# the pretrainings and optical steps cost about twice as much and this budget is not yet
+# re-planned; figures in BUILD_NOTES): pretraining MAE
 # and HTT with htt_cpu's 1,500 steps (~8 and ~19 min: HTT's alignment passes make its steps ~2.6x
 # dearer); finetuning is the other expensive part: an optical step of 16 windows (32 tokens
-# each) is ~0.3 s, a taxel step ~0.04 s. So force and slip are finetuned for 2 seeds x 80 steps
+# each at 64 px) is ~0.3 s, a taxel step ~0.04 s. So force and slip are finetuned for 2 seeds x 80 steps
 # x 16 windows on optical sensors and 2 x 200 x 16 on taxel ones, and classification, where
 # steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
 # for 240 and 600. So few steps cannot train an MLP head from zero, so the CPU scale finetunes
