@@ -33,6 +33,11 @@ or, with --probe ridge (force only), a closed-form ridge with lambda chosen on t
   target/<part> the summary heads' target parts of the whole window (`htt_jax.model.summaries`;
                no network): levels, texture, power (optical only): what a head that fitted its
                target perfectly would hand the probe.
+With --target_r2, every network feature set is also asked how much of the target parts it holds
+linearly: a ridge from the features to each part (`target_slices`: taxel texture split into its
+sorted loads, the z axis's alone, and its vibration), lambda on the val fold, and the test fold's
+R^2 averaged over the part's dimensions (1: the part is a linear function of the features; 0: no
+better than its mean). The probe reads the features, so what they do not hold it cannot read.
 """
 
 from __future__ import annotations
@@ -144,6 +149,30 @@ def target_parts(spec, image_size: int | None, x: np.ndarray, batch: int = 128) 
   return batched(_target_fn(spec, image_size if spec.is_optical else None), None, x, batch)
 
 
+def target_slices(spec, parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+  """`target_parts`' parts, with a taxel window's texture ([sorted channel means by axis (C),
+  channel std (C)], `summaries.texture`) also split into `sorted`, `sorted_z` (the normal axis's
+  sorted loads, what `sim_learnability` reads a taxel object from) and `vibration`."""
+  out = dict(parts)
+  if not spec.is_optical:
+    half = parts["texture"].shape[1] // 2
+    sorted_loads = parts["texture"][:, :half]
+    out["sorted"], out["vibration"] = sorted_loads, parts["texture"][:, half:]
+    if spec.channels % 3 == 0:
+      out["sorted_z"] = sorted_loads[:, 2::3]
+  return out
+
+
+def ridge_r2(f_train, y_train, f_val, y_val, f_eval, y_eval) -> float:
+  """Test R^2 of `fit_ridge` from features to targets (lambda by val mean squared error), averaged
+  over the target's dimensions that vary on the test fold."""
+  pred, _ = fit_ridge(f_train, y_train, f_val, y_val, f_eval, val_error=lambda p, y: np.mean((p - y) ** 2))
+  var = y_eval.var(0)
+  live = var > 1e-10 * max(float(var.max()), 1e-30)
+  r2 = 1.0 - ((pred - y_eval) ** 2).mean(0)[live] / var[live]
+  return float(np.mean(r2))
+
+
 def _mean_abs_error(pred, y):
   return np.abs(pred - y).mean()
 
@@ -205,9 +234,11 @@ def feature_set_names() -> list[str]:
 
 
 def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, random_inits: int = 1,
-        probe: str = "linear") -> dict:
+        probe: str = "linear", target_r2: bool = False) -> dict:
   """Probes every feature set of `feature_set_names()`, or only those named in `sets`, with the
   project's linear probe or (probe="ridge", force only) a closed-form ridge (`fit_ridge`).
+  With target_r2, each network set's result also has `target_r2`: {part: test R^2 of a ridge from
+  it to that target part} (`target_slices`, `ridge_r2`; random/* sets averaged over inits).
 
   random/<readout> reads `random_inits` initialisations (seeds 0..n-1) of the architecture, each
   probed with every seed; its mean and std are over all of them, `init_means` per init."""
@@ -234,10 +265,18 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
                               for k, f in folds.items()}
       if "raw_channels" in wanted:
         feats["raw_channels"] = {k: raw_features.channel_features(spec, f.x) for k, f in folds.items()}
-      if any(name.startswith("target/") for name in wanted):
+      if target_r2 and "val" not in folds:
+        raise ValueError(f"--target_r2 chooses lambda on the val fold; {sensor!r} {task} has none")
+      if target_r2 or any(name.startswith("target/") for name in wanted):
         per_fold = {k: target_parts(spec, bb.model.config.image_size, f.x) for k, f in folds.items()}
         for part in per_fold["train"]:
           feats[f"target/{part}"] = {k: v[part] for k, v in per_fold.items()}
+        targets = {k: target_slices(spec, v) for k, v in per_fold.items()}
+
+      def r2_of(name: str) -> dict[str, float]:
+        f = feats[name]
+        return {part: ridge_r2(f["train"], targets["train"][part], f["val"], targets["val"][part],
+                               f["test"], targets["test"][part]) for part in targets["train"]}
       def add_readouts(kind: str, net: str, params):  # kind: backbone / random; net names the features
         masked = f"{kind}/masked" in wanted
         per_fold = {k: readouts(bb.model, params, sensor, f.x, masked=masked) for k, f in folds.items()}
@@ -255,21 +294,30 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
       for name in wanted:
         if name.startswith("target/") and name not in feats:
           continue  # target/power of a taxel sensor: no image
+        network = name.startswith(("backbone/", "random/"))
         if not name.startswith("random/"):
           res[name] = probe_features(data, feats[name], seeds, probe)
+          if target_r2 and network:
+            res[name]["target_r2"] = r2_of(name)
           continue
         inits = [probe_features(data, feats[f"random@{i}/{name.split('/')[1]}"], seeds, probe)
                  for i in range(random_inits)]
+        if target_r2:
+          r2s = [r2_of(f"random@{i}/{name.split('/')[1]}") for i in range(random_inits)]
+          r2 = {part: float(np.mean([r[part] for r in r2s])) for part in r2s[0]}
         values = [v for r in inits for v in r["values"]]
         res[name] = {**inits[0], "mean": float(np.mean(values)), "std": float(np.std(values)),
                      "values": values, "init_means": [r["mean"] for r in inits],
                      **({"weight_decays": [w for r in inits for w in r["weight_decays"]]}
                         if probe == "linear" else
                         {"metrics": {k: float(np.mean([r["metrics"][k] for r in inits]))
-                                     for k in inits[0]["metrics"]}})}
+                                     for k in inits[0]["metrics"]}}),
+                     **({"target_r2": r2} if target_r2 else {})}
       out["results"][f"{task}/{sensor}"] = res
       log(f"{task}/{sensor} ({time.perf_counter() - t0:.0f} s): " + ", ".join(
-          f"{name} {r['mean']:.3g}±{r['std']:.2g}" for name, r in res.items()))
+          f"{name} {r['mean']:.3g}±{r['std']:.2g}" + (
+              " R2 " + " ".join(f"{p}={v:.2f}" for p, v in r["target_r2"].items()) if "target_r2" in r else "")
+          for name, r in res.items()))
   return out
 
 
@@ -325,6 +373,9 @@ def main(argv=None) -> int:
   ap.add_argument("--probe", choices=("linear", "ridge"), default="linear",
                   help="linear: the project's validated linear probe; ridge: closed-form ridge, "
                        "lambda on the val fold (force only), to rule out the probe's optimiser")
+  ap.add_argument("--target_r2", action="store_true",
+                  help="also report, for every network feature set, the test R^2 of a ridge from it "
+                       "to each summary-target part (what of the target it holds linearly)")
   ap.add_argument("--sets", default="", help="comma-separated feature sets to probe (default: all of them)")
   ap.add_argument("--out", default=None, help="also write the JSON here")
   ap.add_argument("--markdown", default=None, help="a readout JSON to print as a Markdown table (no run)")
@@ -345,7 +396,7 @@ def main(argv=None) -> int:
   res = run(args.data, args.backbone, args.sensors.split(","), args.tasks.split(","),
             list(range(args.seeds)), sets=[s for s in args.sets.split(",") if s],
             log=lambda s: print(s, file=sys.stderr, flush=True), random_inits=args.random_inits,
-            probe=args.probe)
+            probe=args.probe, target_r2=args.target_r2)
   print(json.dumps(res, indent=1))
   if args.out:
     write_json_atomic(args.out, res)

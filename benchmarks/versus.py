@@ -120,6 +120,9 @@ def torch_flags(model, cfg) -> list[str]:
                      f"{sorted(names)} in {model.pairs}")
   optical = [model.spec(s) for s in PEER_SENSORS["optical"]]
   taxel = [model.spec(s) for s in PEER_SENSORS["taxel"]]
+  if any(s.taxel_tokens != "time" for s in taxel):
+    raise ValueError("the peer tokenizes taxel windows along time only; this config has "
+                     f"model.taxel_tokens={model.config.taxel_tokens!r}")
   for group, keys in ((optical, ("frames_per_window", "patch_time", "patch_size")), (taxel, ("patch_time",))):
     for key in keys:
       if len({getattr(s, key) for s in group}) != 1:

@@ -29,6 +29,13 @@ class SensorSpec:
       frames to the model's `image_size`.
     patch_time: frames per token along time (tubelet depth for optical, temporal patch for taxel).
     patch_size: spatial patch side in pixels (optical only).
+    taxel_tokens: taxel only. "time" (the paper's): a token is patch_time frames of every channel;
+      "taxel": a token is patch_time frames of one taxel's (x, y, z) axes, ordered (time, taxel),
+      so a window's tokens are its taxels and attention and pooling run over them (needs
+      channels = 3 * taxels).
+    taxel_grid: taxel only, optional: (rows, cols) of the taxel array (channel = 3 * (cols * row +
+      col) + axis); with taxel_tokens="taxel" the tokens' positions are placed on it (else along
+      one axis).
     mae_mask_ratio: fraction of tokens masked for MAE reconstruction.
     target_mask_ratio: fraction of target tokens masked for cross-sensor prediction.
     layout: human-readable channel layout (taxel) or appearance model (optical).
@@ -45,6 +52,8 @@ class SensorSpec:
   target_mask_ratio: float = 0.9
   layout: str = ""
   pretrain: bool = True
+  taxel_tokens: str = "time"
+  taxel_grid: tuple[int, ...] = ()
 
   def __post_init__(self):
     if self.family not in ("optical", "taxel"):
@@ -73,6 +82,16 @@ class SensorSpec:
       raise ValueError(
           f"sensor {self.name!r}: {self.frames_per_window} frames per window is not a multiple of "
           f"patch_time={self.patch_time}")
+    if self.taxel_tokens not in ("time", "taxel"):
+      raise ValueError(f"sensor {self.name!r}: taxel_tokens must be 'time' or 'taxel', got {self.taxel_tokens!r}")
+    if self.is_optical and (self.taxel_tokens != "time" or self.taxel_grid):
+      raise ValueError(f"sensor {self.name!r}: taxel_tokens / taxel_grid are for taxel sensors")
+    if self.taxel_tokens == "taxel" and self.channels % 3:
+      raise ValueError(f"sensor {self.name!r}: taxel_tokens='taxel' needs (x, y, z) per taxel, "
+                       f"but {self.channels} channels is not a multiple of 3")
+    if self.taxel_grid and math.prod(self.taxel_grid) * 3 != self.channels:
+      raise ValueError(f"sensor {self.name!r}: taxel_grid {self.taxel_grid} has {math.prod(self.taxel_grid)} "
+                       f"taxels, but {self.channels} channels are {self.channels / 3:g} (x, y, z) taxels")
 
   @property
   def frames_per_window(self) -> int:
@@ -87,11 +106,16 @@ class SensorSpec:
   def is_optical(self) -> bool:
     return self.family == "optical"
 
+  @property
+  def taxels(self) -> int:
+    """Tokens per time step with taxel_tokens="taxel" (one per (x, y, z) taxel), else 1."""
+    return self.channels // 3 if self.taxel_tokens == "taxel" else 1
+
   def num_tokens(self, image_size: int | None = None) -> int:
     """Tokens per window; optical sensors need the model's square input side."""
     time_tokens = self.frames_per_window // self.patch_time
     if not self.is_optical:
-      return time_tokens
+      return time_tokens * self.taxels
     if image_size is None or image_size % self.patch_size:
       raise ValueError(f"sensor {self.name!r}: image_size {image_size} must be a multiple of {self.patch_size}")
     return time_tokens * (image_size // self.patch_size) ** 2
@@ -100,7 +124,7 @@ class SensorSpec:
     """Raw values per token (the decoder's output width)."""
     if self.is_optical:
       return self.patch_time * self.patch_size * self.patch_size * 3
-    return self.patch_time * self.channels
+    return self.patch_time * self.channels // self.taxels
 
 
 _REGISTRY: dict[str, SensorSpec] = {}
@@ -129,6 +153,8 @@ def spec_from_dict(d: dict) -> SensorSpec:
   """Inverse of `dataclasses.asdict` (JSON turns tuples into lists)."""
   d = dict(d)
   d["frame_shape"] = tuple(d["frame_shape"])
+  if "taxel_grid" in d:
+    d["taxel_grid"] = tuple(d["taxel_grid"])
   return SensorSpec(**d)
 
 
@@ -144,12 +170,12 @@ DTACT9 = register(SensorSpec(
     layout="9DTact: white-light translucent gel, deformation seen as darkening (grey-ish RGB)"))
 XELA = register(SensorSpec(
     name="xela", family="taxel", rate_hz=100.0, frame_shape=(48,), patch_time=4,
-    mae_mask_ratio=0.60, target_mask_ratio=0.80,
+    mae_mask_ratio=0.60, target_mask_ratio=0.80, taxel_grid=(4, 4),
     layout="Xela uSkin 4x4 taxels x (x, y, z) magnetic field; channel = 3 * (4 * row + col) + axis"))
 # TAC-02's channel layout is not in the paper; this stand-in is a 5x5 three-axis array.
 TAC02 = register(SensorSpec(
     name="tac02", family="taxel", rate_hz=200.0, frame_shape=(75,), patch_time=4,
-    mae_mask_ratio=0.60, target_mask_ratio=0.80,
+    mae_mask_ratio=0.60, target_mask_ratio=0.80, taxel_grid=(5, 5),
     layout="TAC-02 stand-in: 5x5 taxels x (x, y, z) force; channel = 3 * (5 * row + col) + axis"))
 # Held out of pretraining: the paper's Q5 "unseen sensor" (Taxim's original GelSight calibration).
 GELSIGHT = register(SensorSpec(

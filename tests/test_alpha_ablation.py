@@ -217,3 +217,36 @@ def test_masked_readout_pools_only_the_tokens_its_masks_keep(tiny_dataset, tmp_p
     assert np.allclose(moved, pooled, atol=1e-5) == same
   assert readout.readouts(bb.model, bb.params, "xela", x, batch=2, masked=True)["masked"].shape == pooled.shape
   assert "masked" not in readout.readouts(bb.model, bb.params, "xela", x, batch=2)
+
+
+def test_ridge_r2_is_one_for_a_linear_target_and_near_zero_for_an_unrelated_one():
+  import numpy as np
+
+  rng = np.random.default_rng(0)
+  f = rng.normal(size=(600, 8))
+  linear = f @ rng.normal(size=(8, 4)) + 2.0
+  folds = (slice(0, 400), slice(400, 500), slice(500, 600))
+  args = lambda y: [a[s] for s in folds for a in (f, y)]  # noqa: E731  (train, val, test pairs)
+  tr_f, tr_y, va_f, va_y, te_f, te_y = args(linear)
+  assert readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y) > 0.999
+  tr_f, tr_y, va_f, va_y, te_f, te_y = args(rng.normal(size=(600, 4)))
+  assert abs(readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y)) < 0.1
+  half = np.concatenate([linear[:, :2], rng.normal(size=(600, 2))], 1)  # half its dims held
+  tr_f, tr_y, va_f, va_y, te_f, te_y = args(half)
+  assert 0.4 < readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y) < 0.6
+
+
+def test_target_slices_split_a_taxel_texture_into_its_sorted_loads_and_vibration():
+  import numpy as np
+
+  from htt_jax import sensors
+  spec = sensors.get("xela")
+  x = np.random.default_rng(1).normal(size=(5, 20, spec.channels)).astype(np.float32)
+  parts = readout.target_parts(spec, None, x, batch=4)
+  sl = readout.target_slices(spec, parts)
+  z = np.sort(x.mean(1)[:, 2::3], axis=1)  # the normal axis of every taxel, sorted
+  np.testing.assert_allclose(sl["sorted_z"], z, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(sl["vibration"], x.std(1), rtol=1e-4, atol=1e-5)
+  assert sl["sorted"].shape == (5, spec.channels) and set(sl) >= {"levels", "texture"}
+  optical = sensors.get("gsmini")
+  assert readout.target_slices(optical, {"levels": z, "texture": z}).keys() == {"levels", "texture"}

@@ -217,6 +217,25 @@ def test_summary_texture_forgets_where_the_texture_and_the_load_are():
   np.testing.assert_allclose(sorted_levels.reshape(2, -1, 3), np.sort(levels, axis=1), rtol=1e-5, atol=1e-6)
 
 
+def test_a_windows_levels_and_texture_do_not_depend_on_how_its_taxels_are_tokenized():
+  import dataclasses
+
+  from htt_jax import sensors
+  for name in ("xela", "tac02"):
+    time_spec = sensors.get(name)
+    taxel_spec = dataclasses.replace(time_spec, taxel_tokens="taxel", patch_time=time_spec.frames_per_window)
+    series = jnp.asarray(np.random.default_rng(1).normal(size=(3, time_spec.frames_per_window, time_spec.channels)),
+                         jnp.float32)
+    by_time, by_taxel = (tokenizers.patchify(s, series) for s in (time_spec, taxel_spec))
+    np.testing.assert_allclose(summaries.levels(by_taxel, taxel_spec), summaries.levels(by_time, time_spec),
+                               rtol=1e-5, atol=1e-6)
+    for a, b in zip(summaries.texture(by_taxel, taxel_spec), summaries.texture(by_time, time_spec)):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    seen, = summaries.texture(by_taxel[:, :4], taxel_spec)[:1]  # 4 taxels seen: their loads, sorted
+    np.testing.assert_allclose(seen.reshape(3, 4, 3), np.sort(np.asarray(series)[..., :12].mean(1).reshape(3, 4, 3), axis=1),
+                               rtol=1e-5, atol=1e-6)
+
+
 def test_standardised_summary_loss_is_each_values_unexplained_variance_and_blind_to_its_scale():
   rng = np.random.default_rng(0)
   part = rng.normal(size=(32, 6)).astype(np.float32) * np.array([1, 1, 1, 1, 100, 0.01], np.float32)
@@ -256,12 +275,16 @@ def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tok
   assert not np.allclose(some, power, atol=1e-2)
 
 
-@pytest.mark.parametrize("texture,image_power,standardise,weight", [
-    ("window", False, False, 1.0), ("visible", False, False, 1.0), ("visible", True, False, 1.0),
-    ("visible", False, True, 0.3)])
+@pytest.mark.parametrize("texture,image_power,standardise,weight,taxel_tokens", [
+    ("window", False, False, 1.0, "time"), ("visible", False, False, 1.0, "time"),
+    ("visible", True, False, 1.0, "time"), ("visible", False, True, 0.3, "time"),
+    ("window", False, False, 1.0, "taxel"), ("visible", False, False, 1.0, "taxel")])
 def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture, image_power,
-                                                                               standardise, weight):
+                                                                               standardise, weight, taxel_tokens):
   _, model, params, x = setup
+  if taxel_tokens != "time":
+    model = _with(model, taxel_tokens=taxel_tokens)
+    params = model.init(jax.random.key(0))
   textured = _with(model, summary_heads=True, summary_texture=texture, summary_image_power=image_power)
   levels_only = _with(textured, summary_texture="none")
   p = textured.init(jax.random.key(0))

@@ -67,3 +67,44 @@ def test_drop_taxels_blanks_whole_taxels_at_every_time(name, taxels):
   kept = ~blank
   np.testing.assert_array_equal(out4.transpose(0, 3, 1, 2, 4)[kept], x4.transpose(0, 3, 1, 2, 4)[kept])
   assert len({tuple(b) for b in blank}) > 1  # the blanked taxels differ between samples
+
+
+@pytest.mark.parametrize("name,time_tokens", [("xela", 1), ("xela", 2), ("tac02", 1)])
+def test_taxel_tokens_hold_one_taxel_each_and_sit_on_its_grid(name, time_tokens):
+  import dataclasses
+
+  from htt_jax.model import positions
+  base = sensors.get(name)
+  pt = base.frames_per_window // time_tokens
+  spec = dataclasses.replace(base, taxel_tokens="taxel", patch_time=pt)
+  taxels = base.channels // 3
+  x = np.random.default_rng(0).normal(size=(2, base.frames_per_window, base.channels)).astype(np.float32)
+  patches = np.asarray(tokenizers.patchify(spec, x))
+  assert patches.shape == (2, time_tokens * taxels, pt * 3) == (2, spec.num_tokens(), spec.patch_dim())
+  for t, k in [(0, 0), (time_tokens - 1, taxels - 1), (0, 5)]:  # token t * taxels + k: taxel k's x, y, z
+    np.testing.assert_array_equal(patches[:, t * taxels + k].reshape(2, pt, 3),
+                                  x[:, t * pt:(t + 1) * pt, 3 * k:3 * k + 3])
+  np.testing.assert_array_equal(np.asarray(tokenizers.unpatchify(spec, patches, x.shape[1:])), x)
+  assert tokenizers.token_grid(spec, None) == (time_tokens,) + base.taxel_grid
+  emb = positions.for_sensor(spec, None, 192)
+  assert emb.shape == (spec.num_tokens(), 192) and len(np.unique(emb.round(5), axis=0)) == spec.num_tokens()
+  with pytest.raises(ValueError, match="drop_taxels"):
+    tokenizers.drop_taxels(jax.random.key(0), spec, patches, 0.5)
+
+
+def test_model_config_tokenizes_taxel_sensors_by_taxel_only_when_asked():
+  from htt_jax.model.htt import HTT, ModelConfig
+  paper = HTT.create(ModelConfig(image_size=64), ["xela", "gsmini"])
+  assert paper.spec("xela") == sensors.get("xela") and paper.num_tokens("xela") == 5
+  model = HTT.create(ModelConfig(image_size=64, taxel_tokens="taxel", taxel_time_tokens=2), ["xela", "gsmini"])
+  xela = model.spec("xela")
+  assert (xela.taxel_tokens, xela.patch_time, model.num_tokens("xela")) == ("taxel", 10, 32)
+  assert model.spec("gsmini") == sensors.get("gsmini")
+  assert model.config.tokenized(xela) == xela  # idempotent: a stored (already tokenized) spec is kept
+  assert sensors.spec_from_dict(__import__("dataclasses").asdict(xela)) == xela  # backbone.json round trip
+  with pytest.raises(ValueError, match="'xela': 20 frames per window do not split into model.taxel_time_tokens=3"):
+    HTT.create(ModelConfig(image_size=64, taxel_tokens="taxel", taxel_time_tokens=3), ["xela"])
+  with pytest.raises(ValueError, match="model.taxel_tokens must be 'time' or 'taxel'"):
+    ModelConfig(taxel_tokens="row")
+  with pytest.raises(ValueError, match="taxel_grid"):
+    sensors.SensorSpec(name="t", family="taxel", rate_hz=100.0, frame_shape=(48,), patch_time=4, taxel_grid=(3, 3))

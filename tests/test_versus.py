@@ -181,3 +181,11 @@ def test_torch_profile_without_torch_says_so(capsys):
   from benchmarks import torch_profile as tp
   assert tp.main(["--", "--batch=2"]) == 2
   assert "no torch" in capsys.readouterr().err
+
+
+def test_a_config_with_taxel_tokens_is_refused_the_peer_has_none():
+  from experiments.training.model_summary import build_model
+  cfg = versus.load_config("cpu")
+  cfg.model.taxel_tokens = "taxel"
+  with pytest.raises(ValueError, match="taxel_tokens='taxel'"):
+    versus.torch_flags(build_model(cfg), cfg)

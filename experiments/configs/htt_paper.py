@@ -36,6 +36,11 @@ def get_config(arg=None):
   # Not in the paper (False): with the texture, an optical head also predicts the radial power
   # spectrum of the grey image of the same patches (scales up to the whole image).
   c.model.summary_image_power = False
+  # Paper appendix Patching ("time"): a taxel token is 4 frames of every channel. "taxel": one
+  # token per taxel ((x, y, z) over the window / taxel_time_tokens frames, on the taxel grid), so
+  # MAE masks taxels and the trunk attends and pools over them.
+  c.model.taxel_tokens = "time"
+  c.model.taxel_time_tokens = 1
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"

@@ -57,6 +57,17 @@ class ModelConfig:
   # Not in the paper (False); with summary_texture only: an optical sensor's head also predicts
   # the radial power spectrum of the grey image of the same patches (`summaries.image_power`).
   summary_image_power: bool = False
+  # Not in the paper ("time": a taxel token is 4 frames of every channel): "taxel" makes a taxel
+  # sensor's tokens its taxels, each token one taxel's (x, y, z) over the window's
+  # frames / taxel_time_tokens frames, placed on the taxel grid (`SensorSpec.taxel_tokens`).
+  taxel_tokens: str = "time"
+  taxel_time_tokens: int = 1
+
+  def __post_init__(self):
+    if self.taxel_tokens not in ("time", "taxel"):
+      raise ValueError(f"model.taxel_tokens must be 'time' or 'taxel', got {self.taxel_tokens!r}")
+    if not (isinstance(self.taxel_time_tokens, int) and self.taxel_time_tokens >= 1):
+      raise ValueError(f"model.taxel_time_tokens must be an integer >= 1, got {self.taxel_time_tokens!r}")
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -69,6 +80,17 @@ class ModelConfig:
 
   def encoder_depth(self, spec: SensorSpec) -> int:
     return self.optical_encoder_depth if spec.is_optical else self.taxel_encoder_depth
+
+  def tokenized(self, spec: SensorSpec) -> SensorSpec:
+    """The sensor as this model tokenizes it: with taxel_tokens="taxel", a taxel sensor's spec
+    with one token per taxel and taxel_time_tokens of them along time (idempotent)."""
+    if self.taxel_tokens == "time" or spec.is_optical or spec.taxel_tokens == "taxel":
+      return spec
+    frames = spec.frames_per_window
+    if frames % self.taxel_time_tokens:
+      raise ValueError(f"sensor {spec.name!r}: {frames} frames per window do not split into "
+                       f"model.taxel_time_tokens={self.taxel_time_tokens} taxel tokens")
+    return dataclasses.replace(spec, taxel_tokens="taxel", patch_time=frames // self.taxel_time_tokens)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +105,7 @@ class HTT:
     if self.config.dim % self.config.num_heads:
       raise ValueError(f"model.dim={self.config.dim} is not divisible by model.num_heads="
                        f"{self.config.num_heads}")
+    object.__setattr__(self, "specs", tuple(self.config.tokenized(s) for s in self.specs))
     for spec in self.specs:
       if spec.is_optical:
         spec.num_tokens(self.config.image_size)  # validates the image size against the patching
@@ -140,12 +163,15 @@ class HTT:
     return parts
 
   def summary_dim(self, sensor: str) -> int:
-    """Width of `summary_targets`' parts together."""
+    """Width of `summary_targets`' parts together (the patches seen are those an MAE mask keeps:
+    with taxel_tokens="taxel" the texture's width is their number)."""
     spec = self.spec(sensor)
     n = self.num_tokens(sensor)
+    k = n if self.config.summary_texture == "window" else n - tokenizers.num_masked(n, spec.mae_mask_ratio)
     window = jax.ShapeDtypeStruct((1, n, spec.patch_dim()), jnp.float32)
-    ids = jax.ShapeDtypeStruct((1, n), jnp.int32)
-    parts = jax.eval_shape(functools.partial(self.summary_targets, sensor), window, ids, window)
+    seen = jax.ShapeDtypeStruct((1, k, spec.patch_dim()), jnp.float32)
+    ids = jax.ShapeDtypeStruct((1, k), jnp.int32)
+    parts = jax.eval_shape(functools.partial(self.summary_targets, sensor), window, ids, seen)
     return sum(part.shape[1] for part in parts)
 
   def summary_module(self, sensor: str) -> nn.Dense:

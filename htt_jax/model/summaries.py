@@ -33,7 +33,10 @@ def levels(patches_BxNxP, spec):
   patches = patches_BxNxP.astype(jnp.float32)
   if spec.is_optical:
     return patches.mean(axis=-1)
-  return patches.reshape(patches.shape[0], -1, spec.channels).mean(axis=1)
+  b = patches.shape[0]
+  if spec.taxel_tokens == "taxel":  # tokens (time, taxel) of patch_time x 3 values
+    return patches.reshape(b, -1, spec.taxels, spec.patch_time, 3).mean(axis=(1, 3)).reshape(b, -1)
+  return patches.reshape(b, -1, spec.channels).mean(axis=1)
 
 
 def texture(patches_BxKxP, spec) -> list:
@@ -41,13 +44,18 @@ def texture(patches_BxKxP, spec) -> list:
   given, as a list of parts: optical, the mean over patches of each one's log amplitude spectrum
   [B, pt * p * (p//2+1) * 3] (the texture's scale and orientation); taxel, the channel means
   sorted within each axis (the load's distribution over taxels) and each channel's standard
-  deviation over time (vibration), [B, C] each."""
+  deviation over time (vibration), [B, C] each (with taxel_tokens="taxel", of the K taxel
+  patches given: [B, 3K] each, a taxel seen at two times counted twice)."""
   patches = patches_BxKxP.astype(jnp.float32)
   b = patches.shape[0]
   if spec.is_optical:
     return [log_amplitude_spectrum(patches, spec.patch_time, spec.patch_size).mean(axis=1).reshape(b, -1)]
-  series = patches.reshape(b, -1, spec.channels)             # [B, time, C]
-  axes = 3 if spec.channels % 3 == 0 else 1                   # (x, y, z) per taxel, or one axis
+  if spec.taxel_tokens == "taxel":  # each patch is one taxel's (x, y, z) over patch_time frames
+    series = patches.reshape(b, -1, spec.patch_time, 3).transpose(0, 2, 1, 3).reshape(b, spec.patch_time, -1)
+    axes = 3                                                  # [B, time, K * 3]: the taxels given
+  else:
+    series = patches.reshape(b, -1, spec.channels)           # [B, time, C]
+    axes = 3 if spec.channels % 3 == 0 else 1                 # (x, y, z) per taxel, or one axis
   by_axis = jnp.sort(series.mean(axis=1).reshape(b, -1, axes), axis=1)  # [B, taxels, axes], taxels sorted
   return [by_axis.reshape(b, -1), series.std(axis=1)]
 

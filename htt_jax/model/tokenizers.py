@@ -1,7 +1,8 @@
 """Tokenizers: raw windows <-> patch sequences, and static-shape random masking.
 
 Optical windows [B, T, H, W, 3] become tubelets of patch_time x p x p pixels ordered (t, row,
-col); taxel windows [B, T, C] become temporal patches of patch_time frames. Both are exact
+col); taxel windows [B, T, C] become temporal patches of patch_time frames (or, with the spec's
+taxel_tokens="taxel", patch_time frames of one taxel's 3 axes, ordered (t, taxel)). All are exact
 reshapes, so `unpatchify(patchify(x)) == x` bit for bit.
 """
 
@@ -23,6 +24,9 @@ def patchify(spec: SensorSpec, x):
     x = x.transpose(0, 1, 3, 5, 2, 4, 6, 7)  # B, t', row, col, pt, p, p, c
     return x.reshape(b, (t // pt) * (h // p) * (w // p), pt * p * p * c)
   b, t, c = x.shape
+  if spec.taxel_tokens == "taxel":
+    x = x.reshape(b, t // pt, pt, c // 3, 3).transpose(0, 1, 3, 2, 4)  # B, t', taxel, pt, axis
+    return x.reshape(b, (t // pt) * (c // 3), pt * 3)
   return x.reshape(b, t // pt, pt * c)
 
 
@@ -37,15 +41,21 @@ def unpatchify(spec: SensorSpec, patches, frames_shape):
     x = x.transpose(0, 1, 4, 2, 5, 3, 6, 7)
     return x.reshape(b, t, h, w, c)
   t, c = frames_shape
+  if spec.taxel_tokens == "taxel":
+    x = patches.reshape(b, t // pt, c // 3, pt, 3).transpose(0, 1, 3, 2, 4)
+    return x.reshape(b, t, c)
   return patches.reshape(b, t, c)
 
 
 def token_grid(spec: SensorSpec, image_size: int | None) -> tuple[int, ...]:
-  """Token grid shape: (time, rows, cols) for optical, (time,) for taxel."""
+  """Token grid shape: (time, rows, cols) for optical, (time,) for taxel, and with
+  taxel_tokens="taxel" (time, *taxel_grid) or (time, taxels)."""
   time_tokens = spec.frames_per_window // spec.patch_time
   if spec.is_optical:
     side = image_size // spec.patch_size
     return (time_tokens, side, side)
+  if spec.taxel_tokens == "taxel":
+    return (time_tokens,) + (tuple(spec.taxel_grid) or (spec.taxels,))
   return (time_tokens,)
 
 
@@ -86,6 +96,9 @@ def drop_taxels(rng, spec: SensorSpec, patches_BxKxP, ratio: float):
   Taxel channels come as (x, y, z) triples, channel = 3 * taxel + axis (every registry taxel
   layout); a sensor whose channel count is not a multiple of 3 is treated as one axis per taxel.
   """
+  if spec.taxel_tokens != "time":
+    raise ValueError(f"sensor {spec.name!r}: drop_taxels blanks taxels inside temporal patches; with "
+                     f"taxel_tokens={spec.taxel_tokens!r} mask taxel tokens instead")
   c = spec.channels
   axes = 3 if c % 3 == 0 else 1
   taxels = c // axes
