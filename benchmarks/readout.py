@@ -36,7 +36,7 @@ or, with --probe ridge (force only), a closed-form ridge with lambda chosen on t
 With --target_r2, every network feature set is also asked how much of the target parts it holds
 linearly: a ridge from the features to each part (`target_slices`: taxel texture split into its
 sorted loads, the z axis's alone, and its vibration), lambda on the val fold, and the test fold's
-R^2 averaged over the part's dimensions (1: the part is a linear function of the features; 0: no
+R^2 over the part's dimensions together (1: the part is a linear function of the features; 0: no
 better than its mean). The probe reads the features, so what they do not hold it cannot read.
 """
 
@@ -164,13 +164,10 @@ def target_slices(spec, parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def ridge_r2(f_train, y_train, f_val, y_val, f_eval, y_eval) -> float:
-  """Test R^2 of `fit_ridge` from features to targets (lambda by val mean squared error), averaged
-  over the target's dimensions that vary on the test fold."""
+  """Test R^2 of `fit_ridge` from features to targets (lambda by val mean squared error): the
+  fraction of the targets' test variance, all dimensions together, that the ridge explains."""
   pred, _ = fit_ridge(f_train, y_train, f_val, y_val, f_eval, val_error=lambda p, y: np.mean((p - y) ** 2))
-  var = y_eval.var(0)
-  live = var > 1e-10 * max(float(var.max()), 1e-30)
-  r2 = 1.0 - ((pred - y_eval) ** 2).mean(0)[live] / var[live]
-  return float(np.mean(r2))
+  return float(1.0 - ((pred - y_eval) ** 2).sum() / ((y_eval - y_eval.mean(0)) ** 2).sum())
 
 
 def _mean_abs_error(pred, y):

@@ -231,7 +231,7 @@ def test_ridge_r2_is_one_for_a_linear_target_and_near_zero_for_an_unrelated_one(
   assert readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y) > 0.999
   tr_f, tr_y, va_f, va_y, te_f, te_y = args(rng.normal(size=(600, 4)))
   assert abs(readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y)) < 0.1
-  half = np.concatenate([linear[:, :2], rng.normal(size=(600, 2))], 1)  # half its dims held
+  half = np.concatenate([linear[:, :2] / linear[:, :2].std(0), rng.normal(size=(600, 2))], 1)  # half its variance held
   tr_f, tr_y, va_f, va_y, te_f, te_y = args(half)
   assert 0.4 < readout.ridge_r2(tr_f, tr_y, va_f, va_y, te_f, te_y) < 0.6
 

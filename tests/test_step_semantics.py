@@ -231,9 +231,9 @@ def test_a_windows_levels_and_texture_do_not_depend_on_how_its_taxels_are_tokeni
                                rtol=1e-5, atol=1e-6)
     for a, b in zip(summaries.texture(by_taxel, taxel_spec), summaries.texture(by_time, time_spec)):
       np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
-    seen, = summaries.texture(by_taxel[:, :4], taxel_spec)[:1]  # 4 taxels seen: their loads, sorted
-    np.testing.assert_allclose(seen.reshape(3, 4, 3), np.sort(np.asarray(series)[..., :12].mean(1).reshape(3, 4, 3), axis=1),
-                               rtol=1e-5, atol=1e-6)
+    seen = summaries.texture(by_taxel[:, :4], taxel_spec)[0]  # 4 taxels seen: their loads, sorted
+    first_four = np.asarray(series)[..., :12].mean(1).reshape(3, 4, 3)
+    np.testing.assert_allclose(seen.reshape(3, 4, 3), np.sort(first_four, axis=1), rtol=1e-5, atol=1e-6)
 
 
 def test_standardised_summary_loss_is_each_values_unexplained_variance_and_blind_to_its_scale():
