@@ -274,6 +274,7 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
         f = feats[name]
         return {part: ridge_r2(f["train"], targets["train"][part], f["val"], targets["val"][part],
                                f["test"], targets["test"][part]) for part in targets["train"]}
+
       def add_readouts(kind: str, net: str, params):  # kind: backbone / random; net names the features
         masked = f"{kind}/masked" in wanted
         per_fold = {k: readouts(bb.model, params, sensor, f.x, masked=masked) for k, f in folds.items()}
@@ -291,10 +292,9 @@ def run(data_dir, backbone_dir, sensors, tasks, seeds, sets=None, log=print, ran
       for name in wanted:
         if name.startswith("target/") and name not in feats:
           continue  # target/power of a taxel sensor: no image
-        network = name.startswith(("backbone/", "random/"))
         if not name.startswith("random/"):
           res[name] = probe_features(data, feats[name], seeds, probe)
-          if target_r2 and network:
+          if target_r2 and name.startswith("backbone/"):
             res[name]["target_r2"] = r2_of(name)
           continue
         inits = [probe_features(data, feats[f"random@{i}/{name.split('/')[1]}"], seeds, probe)

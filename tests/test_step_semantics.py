@@ -236,6 +236,29 @@ def test_a_windows_levels_and_texture_do_not_depend_on_how_its_taxels_are_tokeni
     np.testing.assert_allclose(seen.reshape(3, 4, 3), np.sort(first_four, axis=1), rtol=1e-5, atol=1e-6)
 
 
+def test_load_shape_forgets_which_taxel_and_how_hard_but_not_how_the_load_spreads():
+  from htt_jax import sensors
+  spec = sensors.get("xela")
+  rng = np.random.default_rng(2)
+  series = rng.normal(size=(2, 20, spec.channels)).astype(np.float32) * 0.1
+  series[..., 2::3] += np.linspace(0, 30, spec.channels // 3)  # a spread of normal loads, std >> the floor
+  shape = np.asarray(summaries.load_shape(tokenizers.patchify(spec, jnp.asarray(series)), spec))
+  assert shape.shape == (2, spec.channels // 3) and np.all(np.diff(shape, axis=1) >= 0)
+  np.testing.assert_allclose(shape.mean(1), 0, atol=1e-5)
+  perm = np.concatenate([3 * t + np.arange(3) for t in rng.permutation(spec.channels // 3)])
+  pressed = series[..., perm].copy()
+  pressed[..., 2::3] = 3 * pressed[..., 2::3] + 5  # the same spread under a harder grasp, on other taxels
+  again = np.asarray(summaries.load_shape(tokenizers.patchify(spec, jnp.asarray(pressed)), spec))
+  np.testing.assert_allclose(again, shape, rtol=0, atol=0.02)  # the floor: 1 % of the scale
+  peaked = series.copy()
+  peaked[..., 2::3] = 0.0
+  peaked[..., 2] = 30.0  # all of the load on one taxel: another shape
+  peaked_shape = np.asarray(summaries.load_shape(tokenizers.patchify(spec, jnp.asarray(peaked)), spec))
+  assert np.abs(peaked_shape - shape).max() > 1
+  with pytest.raises(ValueError, match="'gsmini': the load shape is of"):
+    summaries.load_shape(jnp.zeros((1, 2, 3)), sensors.get("gsmini"))
+
+
 def test_standardised_summary_loss_is_each_values_unexplained_variance_and_blind_to_its_scale():
   rng = np.random.default_rng(0)
   part = rng.normal(size=(32, 6)).astype(np.float32) * np.array([1, 1, 1, 1, 100, 0.01], np.float32)
@@ -275,17 +298,20 @@ def test_image_power_forgets_where_the_contact_is_and_reads_only_the_visible_tok
   assert not np.allclose(some, power, atol=1e-2)
 
 
-@pytest.mark.parametrize("texture,image_power,standardise,weight,taxel_tokens", [
-    ("window", False, False, 1.0, "time"), ("visible", False, False, 1.0, "time"),
-    ("visible", True, False, 1.0, "time"), ("visible", False, True, 0.3, "time"),
-    ("window", False, False, 1.0, "taxel"), ("visible", False, False, 1.0, "taxel")])
+@pytest.mark.parametrize("texture,image_power,standardise,weight,taxel_tokens,load_shape", [
+    ("window", False, False, 1.0, "time", False), ("visible", False, False, 1.0, "time", False),
+    ("visible", True, False, 1.0, "time", False), ("visible", False, True, 0.3, "time", False),
+    ("window", False, False, 1.0, "taxel", False), ("visible", False, False, 1.0, "taxel", False),
+    ("visible", False, False, 1.0, "time", True), ("visible", False, False, 1.0, "taxel", True)])
 def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(setup, texture, image_power,
-                                                                               standardise, weight, taxel_tokens):
+                                                                               standardise, weight, taxel_tokens,
+                                                                               load_shape):
   _, model, params, x = setup
   if taxel_tokens != "time":
     model = _with(model, taxel_tokens=taxel_tokens)
     params = model.init(jax.random.key(0))
-  textured = _with(model, summary_heads=True, summary_texture=texture, summary_image_power=image_power)
+  textured = _with(model, summary_heads=True, summary_texture=texture, summary_image_power=image_power,
+                   summary_load_shape=load_shape)
   levels_only = _with(textured, summary_texture="none")
   p = textured.init(jax.random.key(0))
   rng = jax.random.key(3)
@@ -301,6 +327,8 @@ def test_summary_texture_adds_one_mse_per_texture_part_of_the_patches_it_names(s
     if image_power and spec.is_optical:
       visible = None if texture == "window" else tokenizers.id_mask(keep, patches.shape[1])
       parts.append(summaries.image_power(patches, spec, model.config.image_size, visible))
+    if load_shape and not spec.is_optical:
+      parts.append(summaries.load_shape(source, spec))
     assert sum(q.shape[1] for q in parts) == textured.summary_dim(sensor) == pred.shape[1]
     assert levels_only.summary_dim(sensor) == parts[0].shape[1]
     term, start = 0.0, 0

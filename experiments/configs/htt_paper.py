@@ -36,6 +36,9 @@ def get_config(arg=None):
   # Not in the paper (False): with the texture, an optical head also predicts the radial power
   # spectrum of the grey image of the same patches (scales up to the whole image).
   c.model.summary_image_power = False
+  # Not in the paper (False): with the texture, a taxel head also predicts the shape of the
+  # normal load over the taxels seen (their sorted loads, standardised across taxels).
+  c.model.summary_load_shape = False
   # Paper appendix Patching ("time"): a taxel token is 4 frames of every channel. "taxel": one
   # token per taxel ((x, y, z) over the window / taxel_time_tokens frames, on the taxel grid), so
   # MAE masks taxels and the trunk attends and pools over them.

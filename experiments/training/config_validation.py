@@ -169,6 +169,11 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
            "needs model.summary_heads=True (the texture is a part of the heads' target)")
   _require(not _get(cfg, "model.summary_image_power") or texture != "none", "model.summary_image_power",
            "needs model.summary_texture 'window' or 'visible' (the image power is of the same patches)")
+  _require(not _get(cfg, "model.summary_load_shape") or texture != "none", "model.summary_load_shape",
+           "needs model.summary_texture 'window' or 'visible' (the load shape is of the same patches)")
+  _require(_get(cfg, "model.taxel_tokens") in ("time", "taxel"), "model.taxel_tokens",
+           f"must be 'time' or 'taxel', got {_get(cfg, 'model.taxel_tokens')!r}")
+  _int(cfg, "model.taxel_time_tokens", 1)
 
   batch = _int(cfg, "batch_size", 1)
   per_pair, rem = divmod(batch, len(pairs))

@@ -57,6 +57,10 @@ class ModelConfig:
   # Not in the paper (False); with summary_texture only: an optical sensor's head also predicts
   # the radial power spectrum of the grey image of the same patches (`summaries.image_power`).
   summary_image_power: bool = False
+  # Not in the paper (False); with summary_texture only: a taxel sensor's head also predicts the
+  # shape of the normal load over the taxels it saw, without its level or scale
+  # (`summaries.load_shape`).
+  summary_load_shape: bool = False
   # Not in the paper ("time": a taxel token is 4 frames of every channel): "taxel" makes a taxel
   # sensor's tokens its taxels, each token one taxel's (x, y, z) over the window's
   # frames / taxel_time_tokens frames, placed on the taxel grid (`SensorSpec.taxel_tokens`).
@@ -149,7 +153,8 @@ class HTT:
   def summary_targets(self, sensor: str, patches_BxNxP, keep_BxK, seen_BxKxP) -> list:
     """What the sensor's summary head predicts, as a list of parts [B, width]: the window's
     levels and, per `ModelConfig.summary_texture`, the texture statistics (and, with
-    `summary_image_power`, an optical window's image power) of the whole window (`patches`) or
+    `summary_image_power`, an optical window's image power; with `summary_load_shape`, a taxel
+    window's load shape) of the whole window (`patches`) or
     of the patches the encoder saw (`keep`: their ids, `seen`: them) (`summaries`)."""
     spec = self.spec(sensor)
     parts = [summaries.levels(patches_BxNxP, spec)]
@@ -160,6 +165,8 @@ class HTT:
     if self.config.summary_image_power and spec.is_optical:
       visible = None if texture == "window" else tokenizers.id_mask(keep_BxK, patches_BxNxP.shape[1])
       parts.append(summaries.image_power(patches_BxNxP, spec, self.config.image_size, visible))
+    if self.config.summary_load_shape and not spec.is_optical:
+      parts.append(summaries.load_shape(patches_BxNxP if texture == "window" else seen_BxKxP, spec))
     return parts
 
   def summary_dim(self, sensor: str) -> int:

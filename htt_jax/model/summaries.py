@@ -5,6 +5,7 @@ pure jnp).
   levels                  where and how hard the window is pressed
   texture                 what the raw-signal baselines read the object from, without where
   image_power             an optical window's radial power spectrum, scales beyond a patch included
+  load_shape              a taxel window's load spread over its taxels, without its level or scale
   log_amplitude_spectrum  an optical patch's texture (also the spectral MAE loss's target)
 """
 
@@ -58,6 +59,23 @@ def texture(patches_BxKxP, spec) -> list:
     axes = 3 if spec.channels % 3 == 0 else 1                 # (x, y, z) per taxel, or one axis
   by_axis = jnp.sort(series.mean(axis=1).reshape(b, -1, axes), axis=1)  # [B, taxels, axes], taxels sorted
   return [by_axis.reshape(b, -1), series.std(axis=1)]
+
+
+LOAD_SHAPE_FLOOR = 0.1  # in the model's normalised units (one = a channel's std over the store)
+
+
+def load_shape(patches_BxKxP, spec):
+  """The shape of the normal load's distribution over the taxels of the patches given, without
+  its level or scale [B, taxels]: the normal axis's sorted channel means (`texture`), less their
+  mean over taxels, over their std over taxels plus `LOAD_SHAPE_FLOOR` (so a window with no
+  contact does not blow its noise up). What `raw_features`' load_fraction reads: how the load is
+  spread, not how hard the grasp is (BUILD_NOTES, issue 18, E25)."""
+  if spec.is_optical or spec.channels % 3:
+    raise ValueError(f"sensor {spec.name!r}: the load shape is of (x, y, z) taxels")
+  b = patches_BxKxP.shape[0]
+  normal = texture(patches_BxKxP, spec)[0].reshape(b, -1, 3)[..., 2]   # [B, taxels], sorted
+  centred = normal - normal.mean(axis=1, keepdims=True)
+  return centred / (normal.std(axis=1, keepdims=True) + LOAD_SHAPE_FLOOR)
 
 
 def _radial_bands(height: int, width: int, bands: int) -> np.ndarray:
