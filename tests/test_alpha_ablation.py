@@ -252,19 +252,11 @@ def test_target_slices_split_a_taxel_texture_into_its_sorted_loads_and_vibration
   assert readout.target_slices(optical, {"levels": z, "texture": z}).keys() == {"levels", "texture"}
 
 
-def test_readout_target_r2_scores_every_network_set_or_refuses_a_split_without_val(tiny_dataset, tmp_path):
+def test_readout_target_r2_refuses_a_split_without_a_val_fold_naming_it(tiny_dataset, tmp_path):
   from experiments.evaluation.probe.data import load_task
   from tests.test_encode import make_backbone
   make_backbone(tiny_dataset, tmp_path / "bb")
-  run = lambda: readout.run(tiny_dataset, tmp_path / "bb", ["xela"], ["classification"], [0],  # noqa: E731
-                            sets=["backbone/mean", "random/mean", "target/levels"], log=lambda s: None,
-                            random_inits=2, target_r2=True)
-  if load_task(tiny_dataset, "classification", "xela").val is None:
-    with pytest.raises(ValueError, match="--target_r2 chooses lambda on the val fold"):
-      run()
-    return
-  cell = run()["results"]["classification/xela"]
-  parts = {"levels", "texture", "sorted", "sorted_z", "vibration"}
-  assert set(cell["backbone/mean"]["target_r2"]) == set(cell["random/mean"]["target_r2"]) == parts
-  assert "target_r2" not in cell["target/levels"]
-  assert all(v <= 1.0 for v in cell["backbone/mean"]["target_r2"].values())
+  assert load_task(tiny_dataset, "classification", "xela", image_size=None).val is None  # the tiny store has none
+  with pytest.raises(ValueError, match="--target_r2 chooses lambda on the val fold; 'xela' classification"):
+    readout.run(tiny_dataset, tmp_path / "bb", ["xela"], ["classification"], [0], sets=["backbone/mean"],
+                log=lambda s: None, target_r2=True)
