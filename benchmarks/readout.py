@@ -35,7 +35,7 @@ or, with --probe ridge (force only), a closed-form ridge with lambda chosen on t
                target perfectly would hand the probe.
 With --target_r2, every network feature set is also asked how much of the target parts it holds
 linearly: a ridge from the features to each part (`target_slices`: taxel texture split into its
-sorted loads, the z axis's alone, and its vibration), lambda on the val fold, and the test fold's
+sorted loads, the z axis's alone and its shape, and its vibration), lambda on the val fold, and the test fold's
 R^2 over the part's dimensions together (1: the part is a linear function of the features; 0: no
 better than its mean). The probe reads the features, so what they do not hold it cannot read.
 """
@@ -152,14 +152,16 @@ def target_parts(spec, image_size: int | None, x: np.ndarray, batch: int = 128) 
 def target_slices(spec, parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
   """`target_parts`' parts, with a taxel window's texture ([sorted channel means by axis (C),
   channel std (C)], `summaries.texture`) also split into `sorted`, `sorted_z` (the normal axis's
-  sorted loads, what `sim_learnability` reads a taxel object from) and `vibration`."""
+  sorted loads, what `sim_learnability` reads a taxel object from), `load_shape` (those without
+  their level and scale, `summaries.load_shape`) and `vibration`."""
   out = dict(parts)
   if not spec.is_optical:
     half = parts["texture"].shape[1] // 2
     sorted_loads = parts["texture"][:, :half]
     out["sorted"], out["vibration"] = sorted_loads, parts["texture"][:, half:]
     if spec.channels % 3 == 0:
-      out["sorted_z"] = sorted_loads[:, 2::3]
+      out["sorted_z"] = z = sorted_loads[:, 2::3]
+      out["load_shape"] = (z - z.mean(1, keepdims=True)) / (z.std(1, keepdims=True) + summaries.LOAD_SHAPE_FLOOR)
   return out
 
 

@@ -237,9 +237,11 @@ def test_ridge_r2_is_one_for_a_linear_target_and_near_zero_for_an_unrelated_one(
 
 
 def test_target_slices_split_a_taxel_texture_into_its_sorted_loads_and_vibration():
+  import jax.numpy as jnp
   import numpy as np
 
   from htt_jax import sensors
+  from htt_jax.model import summaries, tokenizers
   spec = sensors.get("xela")
   x = np.random.default_rng(1).normal(size=(5, 20, spec.channels)).astype(np.float32)
   parts = readout.target_parts(spec, None, x, batch=4)
@@ -247,6 +249,8 @@ def test_target_slices_split_a_taxel_texture_into_its_sorted_loads_and_vibration
   z = np.sort(x.mean(1)[:, 2::3], axis=1)  # the normal axis of every taxel, sorted
   np.testing.assert_allclose(sl["sorted_z"], z, rtol=1e-5, atol=1e-5)
   np.testing.assert_allclose(sl["vibration"], x.std(1), rtol=1e-4, atol=1e-5)
+  shape = summaries.load_shape(tokenizers.patchify(spec, jnp.asarray(x)), spec)
+  np.testing.assert_allclose(sl["load_shape"], shape, rtol=1e-4, atol=1e-5)
   assert sl["sorted"].shape == (5, spec.channels) and set(sl) >= {"levels", "texture"}
   optical = sensors.get("gsmini")
   assert readout.target_slices(optical, {"levels": z, "texture": z}).keys() == {"levels", "texture"}
