@@ -160,8 +160,8 @@ def target_slices(spec, parts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     sorted_loads = parts["texture"][:, :half]
     out["sorted"], out["vibration"] = sorted_loads, parts["texture"][:, half:]
     if spec.channels % 3 == 0:
-      out["sorted_z"] = z = sorted_loads[:, 2::3]
-      out["load_shape"] = (z - z.mean(1, keepdims=True)) / (z.std(1, keepdims=True) + summaries.LOAD_SHAPE_FLOOR)
+      out["sorted_z"] = sorted_loads[:, 2::3]
+      out["load_shape"] = np.asarray(summaries.load_shape_of_sorted(sorted_loads, spec))
   return out
 
 

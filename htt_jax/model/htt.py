@@ -161,12 +161,13 @@ class HTT:
     texture = self.config.summary_texture
     if texture == "none":
       return parts
-    parts += summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
+    texture_parts = summaries.texture(patches_BxNxP if texture == "window" else seen_BxKxP, spec)
+    parts += texture_parts
     if self.config.summary_image_power and spec.is_optical:
       visible = None if texture == "window" else tokenizers.id_mask(keep_BxK, patches_BxNxP.shape[1])
       parts.append(summaries.image_power(patches_BxNxP, spec, self.config.image_size, visible))
     if self.config.summary_load_shape and not spec.is_optical:
-      parts.append(summaries.load_shape(patches_BxNxP if texture == "window" else seen_BxKxP, spec))
+      parts.append(summaries.load_shape_of_sorted(texture_parts[0], spec))  # the texture's sorted levels
     return parts
 
   def summary_dim(self, sensor: str) -> int:

@@ -70,10 +70,16 @@ def load_shape(patches_BxKxP, spec):
   mean over taxels, over their std over taxels plus `LOAD_SHAPE_FLOOR` (so a window with no
   contact does not blow its noise up). What `raw_features`' load_fraction reads: how the load is
   spread, not how hard the grasp is (BUILD_NOTES, issue 18, E25)."""
-  if spec.is_optical or spec.channels % 3:
+  if spec.is_optical:
     raise ValueError(f"sensor {spec.name!r}: the load shape is of (x, y, z) taxels")
-  b = patches_BxKxP.shape[0]
-  normal = texture(patches_BxKxP, spec)[0].reshape(b, -1, 3)[..., 2]   # [B, taxels], sorted
+  return load_shape_of_sorted(texture(patches_BxKxP, spec)[0], spec)
+
+
+def load_shape_of_sorted(sorted_levels_BxC, spec):
+  """`load_shape` from `texture`'s first part (channel means sorted within each of 3 axes)."""
+  if spec.channels % 3:
+    raise ValueError(f"sensor {spec.name!r}: the load shape is of (x, y, z) taxels")
+  normal = sorted_levels_BxC.reshape(sorted_levels_BxC.shape[0], -1, 3)[..., 2]  # [B, taxels], sorted
   centred = normal - normal.mean(axis=1, keepdims=True)
   return centred / (normal.std(axis=1, keepdims=True) + LOAD_SHAPE_FLOOR)
 
