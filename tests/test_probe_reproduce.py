@@ -1,10 +1,12 @@
-"""The reproduce tables and claim checks on hand-made results (no training)."""
+"""The reproduce tables and claim checks on hand-made results, and the pretraining it plans."""
 
+import jax
 import numpy as np
 import pytest
 
 from experiments.evaluation.reproduce import claims as reproduce_claims
 from experiments.evaluation.reproduce import tables as reproduce_tables
+from tests import pretrain_runner as pr
 
 SENSORS = ("xela", "tac02", "dtact9", "gsmini")
 
@@ -109,19 +111,61 @@ def test_a_saved_probe_result_is_recognised_after_its_json_round_trip():
   assert not made_with(saved, dataclasses.replace(cfg, steps=cfg.steps + 1), [0, 1, 2])
 
 
-def test_cpu_scale_pretrains_mae_and_htt_alike_but_for_the_alignment_schedule(tmp_path):
-  """HTT gets the paper's phased schedule (alignment on for most of the run), MAE none; every
-  other key, the step count included, is the same, so the two differ in the objective alone."""
-  from experiments.evaluation.reproduce.run import SCALES, pretrain_configs
+def test_cpu_scale_pretrains_the_main_job_as_htt_and_mae_on_its_alpha_zero_steps(tmp_path):
+  """HTT is the README main job's config as it is (htt_cpu.py), MAE the same at alpha = 0; they
+  differ in the alignment keys alone, so the alpha = 0 hold is a prefix they share."""
+  from experiments import configs
+  from experiments.evaluation.reproduce.run import SCALES, pretrain_configs, shared_prefix_steps
   from htt_jax.pretraining import schedules
-  cfgs = {k: v.to_dict() for k, v in pretrain_configs(SCALES["cpu"], tmp_path).items()}
-  mae, htt = cfgs["MAE"], cfgs["HTT"]
-  align_keys = {"align_weight_max", "align_hold_steps", "align_ramp_steps"}
-  assert {k for k in mae if mae[k] != htt[k]} <= align_keys
-  assert mae["align_weight_max"] == 0.0 and htt["align_weight_max"] > 0
-  alphas = [float(schedules.align_weight(t, weight_max=htt["align_weight_max"], hold_steps=htt["align_hold_steps"],
-                                         ramp_steps=htt["align_ramp_steps"])) for t in range(htt["total_steps"])]
-  assert np.mean([a > 0 for a in alphas]) > 0.9 and alphas[-1] == pytest.approx(htt["align_weight_max"])
+  scale = SCALES["cpu"]
+  cfgs = pretrain_configs(scale, tmp_path)
+  main_job = configs.load_file(scale.pretrain_config)
+  main_job.data.root = str(tmp_path.resolve())
+  assert cfgs["HTT"].to_dict() == main_job.to_dict()
+  mae, htt = (c.to_dict() for c in cfgs.values())
+  assert {k for k in mae if mae[k] != htt[k]} == {"align_weight_max"} and mae["align_weight_max"] == 0.0
+  prefix = shared_prefix_steps(cfgs)
+  assert scale.shared_prefix and 0 < prefix == htt["align_hold_steps"] < htt["total_steps"]
+  alpha = [float(schedules.align_weight(t, weight_max=htt["align_weight_max"], hold_steps=htt["align_hold_steps"],
+                                        ramp_steps=htt["align_ramp_steps"])) for t in range(htt["total_steps"])]
+  assert max(alpha[:prefix]) == 0 and alpha[-1] == pytest.approx(htt["align_weight_max"])
+
+
+def test_no_shared_prefix_when_the_configs_differ_beyond_alignment(tmp_path):
+  from experiments.evaluation.reproduce.run import SCALES, pretrain_configs, shared_prefix_steps
+  cfgs = pretrain_configs(SCALES["cpu"], tmp_path)
+  cfgs["MAE"].optim.peak_lr *= 2
+  assert shared_prefix_steps(cfgs) == 0
+  cfgs = pretrain_configs(SCALES["cpu"], tmp_path)
+  cfgs["MAE"].align_weight_max = 0.1  # MAE must be alpha = 0 throughout
+  assert shared_prefix_steps(cfgs) == 0
+
+
+@pytest.mark.slow  # four tiny pretrainings: ~1.5 min
+def test_backbones_from_a_shared_prefix_equal_their_separate_runs(tiny_dataset, tmp_path):
+  """MAE and HTT continued from their shared alpha = 0 steps end where each run alone from
+  scratch ends: HTT bit for bit (the same program, resumed exactly), MAE to float rounding (its
+  last steps compile without the alignment branch)."""
+  from experiments.evaluation.reproduce.run import Clock, Scale, pretrain, pretrain_configs
+  from experiments.training import trainer
+  from htt_jax.backbone import load_backbone
+  scale = Scale(name="t", pretrain_config="experiments/configs/htt_tiny.py", shared_prefix=True,
+                pretrain_overrides=(("total_steps", 6), ("checkpoint_every", 6), ("log_every", 3),
+                                    ("figure_every", 0), ("align_hold_steps", 3), ("align_ramp_steps", 2)))
+  paths = pretrain(scale, tiny_dataset, tmp_path / "shared", lambda s: None, Clock())
+  for name in ("MAE", "HTT"):  # each branch ran only the steps after the prefix
+    assert sorted(pr.losses(paths[name].parent)) == [4, 5, 6], name
+  assert sorted(pr.losses(tmp_path / "shared" / "pretrain" / "prefix")) == [1, 2, 3]
+  for name, cfg in pretrain_configs(scale, tiny_dataset).items():
+    trainer.train(cfg, tmp_path / "alone" / name)
+  params = {(how, name): load_backbone(path).params for name in ("MAE", "HTT")
+            for how, path in (("shared", paths[name]), ("alone", tmp_path / "alone" / name / "backbone"))}
+  leaves = {k: jax.tree.leaves(v) for k, v in params.items()}
+  for a, b in zip(leaves["shared", "HTT"], leaves["alone", "HTT"]):
+    np.testing.assert_array_equal(a, b)
+  for a, b in zip(leaves["shared", "MAE"], leaves["alone", "MAE"]):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  assert max(float(np.abs(a - b).max()) for a, b in zip(leaves["shared", "MAE"], leaves["shared", "HTT"])) > 1e-4
 
 
 def test_task_steps_give_one_task_its_own_finetuning_budget():

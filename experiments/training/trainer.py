@@ -184,8 +184,16 @@ def _tx_init(cfg, params):
   return optimizer.make_optimizer(cfg.optim, cfg.total_steps).init(params)
 
 
-def train(cfg, workdir) -> dict:
-  """Runs (or resumes) pretraining in `workdir`; returns a small summary."""
+def train(cfg, workdir, *, until: int | None = None) -> dict:
+  """Runs (or resumes) pretraining in `workdir`; returns a small summary.
+
+  until: stop at this step (checkpointed there) instead of `cfg.total_steps`, with the learning
+    rate and alignment schedules still those of `cfg.total_steps`: a prefix of the run that
+    other runs branch from (`config.resume_from`). The backbone is exported only at total_steps.
+  """
+  until = cfg.total_steps if until is None else until
+  if not 0 < until <= cfg.total_steps:
+    raise ValueError(f"until={until} must be in 1..total_steps={cfg.total_steps}")
   config_validation.validate(cfg, num_devices=jax.device_count(), process_count=jax.process_count())
   workdir = Path(workdir).expanduser().resolve()
   workdir.mkdir(parents=True, exist_ok=True)
@@ -233,12 +241,12 @@ def train(cfg, workdir) -> dict:
     last.update(step=step, time=now)
     if fetched:
       summary["last_metrics"] = {k: float(v) for k, v in fetched[-1][1].items()}
-      log(_progress_line(step, cfg.total_steps, rate, summary["last_metrics"]))
+      log(_progress_line(step, until, rate, summary["last_metrics"]))
 
   step = start
   with mesh, _StopFlag() as stop:
     try:
-      while step < cfg.total_steps:
+      while step < until:
         local_batch = next(data_iter)
         batch = sharding.global_batch(mesh, local_batch)
         state, metrics = step_fn(state, batch, base_key)
@@ -246,7 +254,7 @@ def train(cfg, workdir) -> dict:
         pending.append((step, metrics))
         # Read the flag once per step: its handler runs whenever the main thread wakes up (often
         # right after the blocking flush below), and a stop must not skip the save it promises.
-        scheduled = step % cfg.checkpoint_every == 0 or step == cfg.total_steps
+        scheduled = step % cfg.checkpoint_every == 0 or step == until
         stopping = stop.should_stop(scheduled or step % cfg.log_every == 0)
         save = scheduled or stopping
         if save or step % cfg.log_every == 0:

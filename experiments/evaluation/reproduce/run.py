@@ -2,7 +2,8 @@
 
     python -m experiments.reproduce --data DATA --out OUT --scale cpu
 
-  1. pretrains two backbones with `experiments.training.trainer.train`: "MAE (ours)" (alpha = 0) and HTT;
+  1. pretrains two backbones with `experiments.training.trainer.train`: "MAE (ours)" (alpha = 0) and HTT,
+     the alpha = 0 steps they share run once (`Scale.shared_prefix`);
   2. probes Scratch, MAE and HTT on every sensor x task (classification, force, slip), finetuned
      (the paper's protocol: Tables 1, 2, A1, A2) and linear on frozen features (with the
      random-weights control), several seeds each;
@@ -38,10 +39,11 @@ class Scale:
   Attributes:
     pretrain_config: config file for both backbones (MAE sets align_weight_max = 0).
     pretrain_overrides: extra config overrides (dotted keys) for both backbones.
-    htt_overrides: overrides for the HTT backbone alone (after pretrain_overrides): the cpu
-      scale gives it the paper's phased schedule, alignment ramped from step 50 over 40 % of
-      the run, where the main job's config adds alignment only in its last 200 steps; MAE, at
+    htt_overrides: overrides for the HTT backbone alone (after pretrain_overrides); MAE, at
       alpha = 0 throughout, has no schedule to change.
+    shared_prefix: HTT's first `align_hold_steps` steps (alpha = 0) are MAE's too, so they run
+      once (OUT/pretrain/prefix) and both backbones continue from its checkpoint there
+      (`config.resume_from`); MAE is still alpha = 0 throughout and HTT its own schedule.
     finetune_seeds, linear_seeds: seeds per probe.
     finetune, linear: probe optimisation.
     finetune_optical: finetuning of optical sensors if it differs (their steps cost ~6x a
@@ -57,6 +59,7 @@ class Scale:
   pretrain_config: str
   pretrain_overrides: tuple = ()
   htt_overrides: tuple = ()
+  shared_prefix: bool = False
   finetune_seeds: int = 3
   linear_seeds: int = 3
   finetune: ProbeConfig = ProbeConfig()
@@ -82,12 +85,14 @@ class Scale:
     return cfg
 
 
-# CPU budget (2 idle cores, 56 min in all in session 14, with htt_cpu at 64 px; at today's 96 px
-# the pretrainings and optical steps cost about twice as much and this budget is not yet
-# re-planned; figures in BUILD_NOTES): pretraining MAE
-# and HTT with htt_cpu's 1,500 steps (~8 and ~19 min: HTT's alignment passes make its steps ~2.6x
-# dearer); finetuning is the other expensive part: an optical step of 16 windows (32 tokens
-# each at 64 px) is ~0.3 s, a taxel step ~0.04 s. So force and slip are finetuned for 2 seeds x 80 steps
+# CPU budget (2 idle cores, 90 minutes; the last run's phases are in BUILD_NOTES, "Downstream"):
+# pretraining is htt_cpu's own run (the README's main job): 1,300 MAE-only steps, then alignment
+# ramped in over the last 200 (E10: alignment from step 50 read out as late alignment did, at
+# 2.6x the step's cost). MAE and HTT share those 1,300 alpha = 0 steps (`shared_prefix`), which
+# run once; each then continues for its last 200 steps, so both pretrain for about the cost of
+# one job (session 14, at 64 px and with alignment from step 50 for HTT, spent 28 of its 56
+# minutes pretraining two separate runs). Finetuning is the other expensive part: an optical step
+# of 16 windows costs ~6x a taxel one (72 tokens each at 96 px). So force and slip are finetuned for 2 seeds x 80 steps
 # x 16 windows on optical sensors and 2 x 200 x 16 on taxel ones, and classification, where
 # steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
 # for 240 and 600. So few steps cannot train an MLP head from zero, so the CPU scale finetunes
@@ -101,8 +106,7 @@ class Scale:
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
-        htt_overrides=(("align_hold_steps", 50), ("align_ramp_steps", 600)),
-        finetune_seeds=2, linear_seeds=3,
+        shared_prefix=True, finetune_seeds=2, linear_seeds=3,
         finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
                              weight_decay=0.05, clip_norm=1.0, head="lp", augment="dihedral"),
         finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=1e-4,
@@ -115,7 +119,9 @@ SCALES = {
     # Smoke test of the whole machinery in minutes (numbers mean nothing).
     "tiny": Scale(
         name="tiny", unseen_finetune_tasks=("classification",), pretrain_config="experiments/configs/htt_tiny.py",
-        pretrain_overrides=(("total_steps", 10), ("checkpoint_every", 10), ("log_every", 5)),
+        pretrain_overrides=(("total_steps", 10), ("checkpoint_every", 10), ("log_every", 5),
+                            ("align_hold_steps", 5), ("align_ramp_steps", 3)),
+        shared_prefix=True,
         finetune_seeds=2, linear_seeds=2,
         finetune=ProbeConfig(mode="finetune", steps=5, batch_size=8, lr=1e-3, warmup_steps=1,
                              head="lp", augment="dihedral"),
@@ -170,28 +176,55 @@ def pretrain_configs(scale: Scale, data_dir) -> dict:
           "HTT": load_config(scale.pretrain_config, data_dir, common + tuple(scale.htt_overrides))}
 
 
+ALIGN_KEYS = ("align_weight_max", "align_hold_steps", "align_ramp_steps")
+
+
+def shared_prefix_steps(configs: dict) -> int:
+  """Steps MAE and HTT share: HTT's alpha = 0 hold, when the two configs differ in the
+  alignment keys alone and MAE's alpha is 0 (0 otherwise: nothing to share)."""
+  mae, htt = (configs[k].to_dict() for k in ("MAE", "HTT"))
+  same = all(mae[k] == htt[k] for k in set(mae) | set(htt) if k not in ALIGN_KEYS)
+  return int(htt["align_hold_steps"]) if same and mae["align_weight_max"] == 0 else 0
+
+
 def pretrain(scale: Scale, data_dir, out: Path, log, clock: Clock) -> dict[str, Path]:
-  """MAE (alpha = 0) and HTT backbones in OUT/pretrain/{mae,htt}/backbone (skipped if present)."""
+  """MAE (alpha = 0) and HTT backbones in OUT/pretrain/{mae,htt}/backbone (skipped if present),
+  with the steps they share run once in OUT/pretrain/prefix when `scale.shared_prefix`."""
   from experiments.training import trainer
   from htt_jax.backbone import is_backbone
 
-  paths = {}
-  for name, cfg in pretrain_configs(scale, data_dir).items():
-    workdir = out / "pretrain" / name.lower()
-    path = workdir / "backbone"
-    if not is_backbone(path):
-      log(f"== pretraining {name} ({scale.pretrain_config}, {cfg.total_steps} steps, "
-          f"align_weight_max={cfg.align_weight_max} after {cfg.align_hold_steps} + "
-          f"{cfg.align_ramp_steps} ramp steps) into {workdir}")
-      t = time.perf_counter()
-      summary = trainer.train(cfg, workdir)
-      clock.phase(f"pretrain {name}", time.perf_counter() - t)
-      if not is_backbone(path):  # stopped early (Ctrl-C / SIGTERM): the checkpoint resumes it
-        raise SystemExit(f"pretraining {name} stopped at step {summary.get('end_step')}; run the "
-                         f"same command again to resume")
-    else:
+  configs = pretrain_configs(scale, data_dir)
+  prefix = shared_prefix_steps(configs) if scale.shared_prefix else 0
+  if scale.shared_prefix and not prefix:
+    raise ValueError(f"scale {scale.name!r} asks for a shared prefix, but its MAE and HTT configs "
+                     f"share no alpha = 0 steps (they must differ in {ALIGN_KEYS} alone)")
+  paths = {name: out / "pretrain" / name.lower() / "backbone" for name in configs}
+  prefix_dir = out / "pretrain" / "prefix"
+  if prefix and not all(is_backbone(p) for p in paths.values()):
+    log(f"== pretraining the {prefix} alpha = 0 steps MAE and HTT share into {prefix_dir}")
+    t = time.perf_counter()
+    summary = trainer.train(configs["HTT"], prefix_dir, until=prefix)
+    clock.phase("pretrain shared prefix", time.perf_counter() - t)
+    if summary["end_step"] != prefix:  # stopped early (Ctrl-C / SIGTERM)
+      raise SystemExit(f"the shared pretraining prefix stopped at step {summary['end_step']} of "
+                       f"{prefix}; run the same command again to resume")
+  for name, cfg in configs.items():
+    path, workdir = paths[name], paths[name].parent
+    if is_backbone(path):
       log(f"== {name} backbone found at {path}: not pretraining again")
-    paths[name] = path
+      continue
+    if prefix:
+      cfg.resume_from = str(prefix_dir)
+    log(f"== pretraining {name} ({scale.pretrain_config}, {cfg.total_steps} steps"
+        f"{f', from the shared step {prefix}' if prefix else ''}, align_weight_max="
+        f"{cfg.align_weight_max} after {cfg.align_hold_steps} + {cfg.align_ramp_steps} ramp steps) "
+        f"into {workdir}")
+    t = time.perf_counter()
+    summary = trainer.train(cfg, workdir)
+    clock.phase(f"pretrain {name}", time.perf_counter() - t)
+    if not is_backbone(path):  # stopped early (Ctrl-C / SIGTERM): the checkpoint resumes it
+      raise SystemExit(f"pretraining {name} stopped at step {summary.get('end_step')}; run the "
+                       f"same command again to resume")
   return paths
 
 
