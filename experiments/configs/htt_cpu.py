@@ -34,6 +34,12 @@ def get_config(arg=None):
   # points (Xela / TAC-02 / 9DTact / GSMini; levels only: +4.5 / +3.9 / +4.9 / +4.1), force
   # better than random weights on all four (+0.16 / +0.13 / +0.08 / +0.24 N).
   c.model.summary_texture = "visible"
+  # ... and, for taxel windows, the normal load's shape over the taxels seen (E27, 96 px, 3 seeds,
+  # gap over random weights): Xela +6.4 points (without it +3.9), TAC-02 +8.4 (+5.0); optical
+  # sensors level within their seed spread (9DTact +8.0 against +8.6, GSMini +13.1 against
+  # +14.0); force better than random weights on all four (+0.17 / +0.10 / +0.16 / +0.27 N). The
+  # object sits in how the load spreads over the grid, not in its level (E25). No extra cost.
+  c.model.summary_load_shape = True
   c.batch_size = 64
   # The paper's literal objective and schedule (htt_paper.py) at 450 steps gave a backbone barely
   # better than random weights (BUILD_NOTES, issue 18). Measured levers, kept here:
