@@ -92,6 +92,27 @@ def test_taxel_tokens_hold_one_taxel_each_and_sit_on_its_grid(name, time_tokens)
     tokenizers.drop_taxels(jax.random.key(0), spec, patches, 0.5)
 
 
+def test_optical_patch_size_sets_every_optical_sensor_s_patches_only():
+  from htt_jax.model.htt import HTT, ModelConfig
+  model = HTT.create(ModelConfig(image_size=64, optical_patch_size=8), ["xela", "gsmini", "dtact9"])
+  for name in ("gsmini", "dtact9"):
+    assert model.spec(name).patch_size == 8 and model.num_tokens(name) == 2 * (64 // 8) ** 2
+  assert model.spec("xela") == sensors.get("xela")
+  assert model.config.tokenized(model.spec("gsmini")) == model.spec("gsmini")  # idempotent
+  assert HTT.create(ModelConfig(image_size=64), ["gsmini"]).spec("gsmini") == sensors.get("gsmini")
+  x = np.random.default_rng(0).normal(size=(2, 4, 64, 64, 3)).astype(np.float32)
+  patches = tokenizers.patchify(model.spec("gsmini"), x)
+  assert patches.shape == (2, 128, 2 * 8 * 8 * 3)
+  np.testing.assert_array_equal(np.asarray(tokenizers.unpatchify(model.spec("gsmini"), patches, x.shape[1:])), x)
+  params = model.init(jax.random.key(0))
+  from htt_jax.model.htt import embed
+  assert embed(model, params, "gsmini", x).shape == (2, 128, model.config.dim)
+  with pytest.raises(ValueError, match="image_size 60 must be a multiple of 8"):
+    HTT.create(ModelConfig(image_size=60, optical_patch_size=8), ["gsmini"])
+  with pytest.raises(ValueError, match="model.optical_patch_size must be an integer >= 0"):
+    ModelConfig(optical_patch_size=-4)
+
+
 def test_model_config_tokenizes_taxel_sensors_by_taxel_only_when_asked():
   from htt_jax.model.htt import HTT, ModelConfig
   paper = HTT.create(ModelConfig(image_size=64), ["xela", "gsmini"])

@@ -44,6 +44,9 @@ def get_config(arg=None):
   # MAE masks taxels and the trunk attends and pools over them.
   c.model.taxel_tokens = "time"
   c.model.taxel_time_tokens = 1
+  # Paper appendix Patching (0: the registry's 16 x 16-pixel optical patches); a side in pixels
+  # sets every optical sensor's patches (image_size must be a multiple of it).
+  c.model.optical_patch_size = 0
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"

@@ -155,11 +155,14 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
     _int(cfg, f"model.{key}", 0 if key != "trunk_depth" else 1)
   _float(cfg, "model.mlp_ratio", 0.0, low_open=True)
   image_size = _int(cfg, "model.image_size", 1)
+  patch = _int(cfg, "model.optical_patch_size", 0)
   for name in names:
     spec = sensor_registry.get(name)
     if spec.is_optical:
-      _require(image_size % spec.patch_size == 0, "model.image_size",
-               f"{image_size} is not a multiple of {name}'s patch size {spec.patch_size}")
+      key = "model.optical_patch_size" if patch else "model.image_size"
+      _require(image_size % (patch or spec.patch_size) == 0, key,
+               f"model.image_size={image_size} is not a multiple of {name}'s patch size "
+               f"{patch or spec.patch_size}")
   _require(_get(cfg, "model.dtype_mm") in ("float32", "bfloat16", "float16"), "model.dtype_mm",
            f"must be float32, bfloat16 or float16, got {_get(cfg, 'model.dtype_mm')!r}")
   texture = _get(cfg, "model.summary_texture")

@@ -66,12 +66,18 @@ class ModelConfig:
   # frames / taxel_time_tokens frames, placed on the taxel grid (`SensorSpec.taxel_tokens`).
   taxel_tokens: str = "time"
   taxel_time_tokens: int = 1
+  # Not in the paper (0: the registry's 16 px for every optical sensor): the side in pixels of
+  # an optical sensor's spatial patches, so that image_size and tokens per window vary apart.
+  optical_patch_size: int = 0
 
   def __post_init__(self):
     if self.taxel_tokens not in ("time", "taxel"):
       raise ValueError(f"model.taxel_tokens must be 'time' or 'taxel', got {self.taxel_tokens!r}")
     if not (isinstance(self.taxel_time_tokens, int) and self.taxel_time_tokens >= 1):
       raise ValueError(f"model.taxel_time_tokens must be an integer >= 1, got {self.taxel_time_tokens!r}")
+    if not (isinstance(self.optical_patch_size, int) and self.optical_patch_size >= 0):
+      raise ValueError(f"model.optical_patch_size must be an integer >= 0 (0: the registry's), got "
+                       f"{self.optical_patch_size!r}")
 
   @classmethod
   def from_config(cls, cfg) -> "ModelConfig":
@@ -86,9 +92,12 @@ class ModelConfig:
     return self.optical_encoder_depth if spec.is_optical else self.taxel_encoder_depth
 
   def tokenized(self, spec: SensorSpec) -> SensorSpec:
-    """The sensor as this model tokenizes it: with taxel_tokens="taxel", a taxel sensor's spec
-    with one token per taxel and taxel_time_tokens of them along time (idempotent)."""
-    if self.taxel_tokens == "time" or spec.is_optical or spec.taxel_tokens == "taxel":
+    """The sensor as this model tokenizes it (idempotent): an optical sensor's spec with
+    optical_patch_size when it is set; with taxel_tokens="taxel", a taxel sensor's spec with one
+    token per taxel and taxel_time_tokens of them along time."""
+    if spec.is_optical:
+      return dataclasses.replace(spec, patch_size=self.optical_patch_size or spec.patch_size)
+    if self.taxel_tokens == "time" or spec.taxel_tokens == "taxel":
       return spec
     frames = spec.frames_per_window
     if frames % self.taxel_time_tokens:
