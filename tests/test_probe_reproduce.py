@@ -53,6 +53,21 @@ def test_claims_hold_on_results_that_satisfy_them():
     assert claims[cid]["holds"] is True, (cid, claims[cid]["evidence"])
   assert claims["T1.2"]["robust"] is True  # HTT 65 vs MAE 60.5, stds ~1.4 and 0.7
   assert "Q5.1" not in claims
+  md = reproduce_claims.markdown(list(claims.values()))
+  assert "| T1.2 |" in md and "**holds (robust)**" in md.split("| T1.2 |")[1].split("\n")[0]
+
+
+def test_claims_that_hold_inside_the_seed_spread_say_so():
+  # HTT beats MAE on Xela and TAC-02 force by 0.001 N while their seeds spread by 0.007, so
+  # only 2 of the 3 wins T2.3 needs are robust: it holds, not robustly.
+  results = make_results()
+  for s in ("xela", "tac02"):
+    results[("finetune", "HTT", s, "force")] = _result(
+        mae_3d=(0.799, 0.809), mae_shear=(0.4, 0.4), mae_normal=(1.6, 1.6))
+  claims = _by_id(reproduce_claims.check_all(results, SENSORS, {"unseen": None}))
+  assert claims["T2.3"]["holds"] is True and claims["T2.3"]["robust"] is False
+  row = reproduce_claims.markdown([claims["T2.3"]]).split("| T2.3 |")[1].split("\n")[0]
+  assert "**holds (within seed noise)**" in row
 
 
 def test_claims_fail_or_are_not_run_when_the_results_say_so():

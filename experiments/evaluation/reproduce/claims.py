@@ -192,10 +192,13 @@ def _htt_all_classes(R, sensors) -> dict:
 def markdown(claims: list[dict]) -> str:
   mark = {True: "holds", False: "does not hold", None: "not run"}
   lines = ["# The paper's claims on this data", "",
-           "`robust`: every margin exceeds both sides' standard deviation over seeds.", "",
+           "`robust`: every margin exceeds both sides' standard deviation over seeds; `within seed "
+           "noise`: the means compare as the paper says, but some margin does not.", "",
            "| id | claim (paper) | how it is checked here | result | evidence |", "|---|---|---|---|---|"]
   for c in claims:
-    res = mark[c["holds"]] + (" (robust)" if c.get("robust") else "")
+    res = mark[c["holds"]]
+    if c["holds"] and c.get("robust") is not None:
+      res += " (robust)" if c["robust"] else " (within seed noise)"
     lines.append(f"| {c['id']} | {c['paper']} *({c['source']})* | {c['check']} | **{res}** | "
                  f"{c['evidence']} |")
   return "\n".join(lines) + "\n"
