@@ -23,14 +23,20 @@ flags.DEFINE_string("out", None, "output directory", required=True)
 flags.DEFINE_integer("steps", None, "optimiser steps (default: 1000 linear, 300 finetune)")
 flags.DEFINE_integer("batch_size", None, "windows per step (default: 256 linear, 32 finetune)")
 flags.DEFINE_float("lr", None, "peak learning rate (default: 3e-3 linear, 2e-4 finetune)")
-flags.DEFINE_enum("class_balance", "none", ["none", "weights", "sampling"],
-                  "imbalanced classes (slip): inverse-frequency loss weights or balanced sampling")
-flags.DEFINE_enum("augment", "none", ["none", "dihedral"],
+flags.DEFINE_enum("class_balance", None, ["none", "weights", "sampling"],
+                  "imbalanced classes (slip): inverse-frequency loss weights or balanced sampling "
+                  "(default none)")
+flags.DEFINE_enum("augment", None, ["none", "dihedral"],
                   "finetune: 'dihedral' shows each classification/slip training window under a random "
-                  "flip or quarter turn (gel image; square taxel grid with its vectors; force never)")
-flags.DEFINE_enum("pool", "mean", ["mean", "meanstd"],
+                  "flip or quarter turn (gel image; square taxel grid with its vectors; force never; "
+                  "default none)")
+flags.DEFINE_enum("pool", None, ["mean", "meanstd"],
                   "what the head reads: the mean over tokens (paper), or the mean and standard deviation "
-                  "over tokens concatenated")
+                  "over tokens concatenated (default mean)")
+flags.DEFINE_enum("protocol", None, ["cpu", "paper", "tiny"],
+                  "start from `experiments.reproduce --scale PROTOCOL`'s probe settings for this mode, "
+                  "task and sensor (LP-FT head, warm-up, weight decay, ...); the flags above that are "
+                  "given replace theirs")
 flags.DEFINE_string("scratch_config", "experiments/configs/htt_cpu.py",
                     "architecture of --backbone scratch (a config file's `model` section)")
 flags.DEFINE_string("name", None, "method name in the outputs (default: backbone dir name / Scratch)")
@@ -42,9 +48,14 @@ def main(argv):
   from experiments.runtime import console
   console.configure("probe", os.path.join(f.out, "logs"))
   from experiments.evaluation.probe import run as probes
-  from experiments.evaluation.probe.train import default_config
-  cfg = default_config(f.mode, steps=f.steps, batch_size=f.batch_size, lr=f.lr,
-                       class_balance=f.class_balance, augment=f.augment, pool=f.pool)
+  optical = False
+  if f.protocol:
+    from data_pipelines.store import hpt_store
+    specs = hpt_store.open_dataset(f.data).sensor_specs
+    optical = f.sensor in specs and specs[f.sensor].is_optical  # run_probe names a missing sensor
+  cfg = probes.protocol_config(f.protocol, f.mode, f.task, optical, steps=f.steps,
+                               batch_size=f.batch_size, lr=f.lr, class_balance=f.class_balance,
+                               augment=f.augment, pool=f.pool)
   probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
                    cfg=cfg, scratch_config=f.scratch_config, method_name=f.name)
 

@@ -199,3 +199,26 @@ def test_task_steps_give_one_task_its_own_finetuning_budget():
     assert dataclasses.replace(cfg, steps=base.steps, warmup_steps=base.warmup_steps) == base
     assert scale.probe_config("finetune", optical, "force") == base
   assert scale.probe_config("linear", True, task) == scale.linear
+
+
+def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place():
+  """`experiments.probe --protocol cpu [--lr ...] [--augment ...]` runs what E28 recorded: each
+  row of its JSON lines was run with the cpu scale's settings and that row's changes."""
+  import dataclasses
+  import json
+  from pathlib import Path
+
+  from experiments.evaluation.probe.run import protocol_config
+  from experiments.evaluation.probe.train import default_config
+  assert protocol_config(None, "finetune", "force", False, lr=None, augment="dihedral") == \
+      default_config("finetune", augment="dihedral")
+  rows = [json.loads(line) for line in
+          Path("benchmarks/results/diagnosis/e28_finetune_knobs.jsonl").read_text().splitlines()]
+  assert len(rows) == 10  # GSMini 7, 9DTact 3
+  for row in rows:
+    changes = dict(kv.split("=") for kv in row["variant"].split(",")) if row["variant"] != "base" else {}
+    cfg = protocol_config("cpu", "finetune", "classification", True, lr=float(changes.get("lr", 0)) or None,
+                          augment=changes.get("augment"))
+    assert dataclasses.asdict(cfg) == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
+  taxel = protocol_config("cpu", "finetune", "classification", False)
+  assert (taxel.steps, taxel.lr) == (600, 3e-4)  # the taxel budget, not the optical one

@@ -93,7 +93,7 @@ def test_taxel_tokens_hold_one_taxel_each_and_sit_on_its_grid(name, time_tokens)
 
 
 def test_optical_patch_size_sets_every_optical_sensor_s_patches_only():
-  from htt_jax.model.htt import HTT, ModelConfig
+  from htt_jax.model.htt import HTT, ModelConfig, embed
   model = HTT.create(ModelConfig(image_size=64, optical_patch_size=8), ["xela", "gsmini", "dtact9"])
   for name in ("gsmini", "dtact9"):
     assert model.spec(name).patch_size == 8 and model.num_tokens(name) == 2 * (64 // 8) ** 2
@@ -105,7 +105,6 @@ def test_optical_patch_size_sets_every_optical_sensor_s_patches_only():
   assert patches.shape == (2, 128, 2 * 8 * 8 * 3)
   np.testing.assert_array_equal(np.asarray(tokenizers.unpatchify(model.spec("gsmini"), patches, x.shape[1:])), x)
   params = model.init(jax.random.key(0))
-  from htt_jax.model.htt import embed
   assert embed(model, params, "gsmini", x).shape == (2, 128, model.config.dim)
   with pytest.raises(ValueError, match="image_size 60 must be a multiple of 8"):
     HTT.create(ModelConfig(image_size=60, optical_patch_size=8), ["gsmini"])

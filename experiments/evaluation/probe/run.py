@@ -173,6 +173,17 @@ def model_config_from_file(path: str) -> ModelConfig:
   return ModelConfig.from_config(configs.load_file(path).model)
 
 
+def protocol_config(protocol: str | None, mode: str, task: str, optical: bool, **given) -> ProbeConfig:
+  """The probe settings of `experiments.reproduce --scale protocol` for this mode, task and
+  sensor family (None: `default_config`), with the `given` values (None: unset) in their place."""
+  given = {k: v for k, v in given.items() if v is not None}
+  if protocol is None:
+    return default_config(mode, **given)
+  from experiments.evaluation.reproduce.run import SCALES  # reproduce imports this module
+
+  return dataclasses.replace(SCALES[protocol].probe_config(mode, optical, task), **given)
+
+
 def run_probe(backbone: str, data_dir, task: str, sensor: str, mode: str, seeds, out_dir, *,
               cfg: ProbeConfig, scratch_config: str = "experiments/configs/htt_cpu.py",
               method_name: str | None = None, log=print) -> dict:
