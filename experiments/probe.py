@@ -4,6 +4,8 @@ r"""Probe a backbone (or Scratch) on one downstream task and sensor.
       --task classification --sensor gsmini --mode linear --seeds 3 --out results/probe_gsmini_cls
   python -m experiments.probe --backbone scratch --data DATA --task slip --sensor xela \
       --mode finetune --seeds 3 --out /tmp/scratch_xela_slip --class_balance weights
+  python -m experiments.probe --backbone runs/htt_cpu/backbone --data DATA --task classification \
+      --sensor gsmini --protocol cpu --augment_grid none,dihedral --lr_grid 1e-4,3e-4 --out OUT
 
 Writes OUT/result.json, OUT/result.md and pictures (confusion.png or force_scatter.png).
 """
@@ -33,6 +35,11 @@ flags.DEFINE_enum("augment", None, ["none", "dihedral"],
 flags.DEFINE_enum("pool", None, ["mean", "meanstd"],
                   "what the head reads: the mean over tokens (paper), or the mean and standard deviation "
                   "over tokens concatenated (default mean)")
+flags.DEFINE_list("augment_grid", None,
+                  "finetune: augmentations to select from on the validation fold, e.g. none,dihedral "
+                  "(with --lr_grid: every pair; the first seed trains each, all seeds run the best)")
+flags.DEFINE_list("lr_grid", None, "finetune: peak learning rates to select from on the validation "
+                  "fold, e.g. 1e-4,3e-4")
 flags.DEFINE_enum("protocol", None, ["cpu", "paper", "tiny"],
                   "start from `experiments.reproduce --scale PROTOCOL`'s probe settings for this mode, "
                   "task and sensor (LP-FT head, warm-up, weight decay, ...); the flags above that are "
@@ -55,7 +62,9 @@ def main(argv):
     optical = f.sensor in specs and specs[f.sensor].is_optical  # run_probe names a missing sensor
   cfg = probes.protocol_config(f.protocol, f.mode, f.task, optical, steps=f.steps,
                                batch_size=f.batch_size, lr=f.lr, class_balance=f.class_balance,
-                               augment=f.augment, pool=f.pool)
+                               augment=f.augment, pool=f.pool,
+                               augment_grid=tuple(f.augment_grid) if f.augment_grid else None,
+                               lr_grid=tuple(map(float, f.lr_grid)) if f.lr_grid else None)
   probes.run_probe(f.backbone, f.data, f.task, f.sensor, f.mode, list(range(f.seeds)), f.out,
                    cfg=cfg, scratch_config=f.scratch_config, method_name=f.name)
 

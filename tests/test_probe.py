@@ -245,3 +245,59 @@ def test_meanstd_pool_reads_the_mean_and_std_over_tokens_in_linear_and_finetune(
   assert run["params"]["head"]["hidden"]["kernel"].shape[0] == 2 * bb.model.config.dim
   with pytest.raises(ValueError, match="pool.*'max'"):
     ProbeConfig(pool="max")
+
+
+def _press_task(n_train=128, n_val=64, n_test=64):
+  """Force = how hard half of Xela's channels are pressed (learnable in a few dozen steps)."""
+  rng = np.random.default_rng(0)
+  n = n_train + n_val + n_test
+  x = rng.normal(size=(n, 20, 48)).astype(np.float32)
+  press = rng.normal(size=n).astype(np.float32)
+  x[:, :, :24] += press[:, None, None]
+  y = np.stack([press, -press, 2 * press], 1)
+  folds = [Fold(x[a:a + k], y[a:a + k], np.arange(k))
+           for a, k in ((0, n_train), (n_train, n_val), (n_train + n_val, n_test))]
+  return TaskData(sensor="xela", task=Task("force", 3), train=folds[0], test=folds[2],
+                  class_names=(), data_dir="synthetic", norm_stats=(np.zeros(48), np.ones(48)),
+                  val=folds[1])
+
+
+def test_finetune_candidates_are_the_grid_pairs_that_train_differently(tiny_dataset):
+  from experiments.evaluation.probe.train import finetune_candidates
+  specs = hpt_store.open_dataset(tiny_dataset).sensor_specs
+  cfg = dataclasses.replace(FINETUNE, augment_grid=("none", "dihedral"), lr_grid=(1e-4, 3e-4))
+  cands = finetune_candidates(Task("classification", 20), specs["gsmini"], cfg)
+  assert [(c.augment, c.lr) for c in cands] == [("none", 1e-4), ("none", 3e-4),
+                                                ("dihedral", 1e-4), ("dihedral", 3e-4)]
+  assert all(c.augment_grid == () and c.lr_grid == () for c in cands)
+  # Force windows are never transformed: the augmentation axis collapses.
+  assert [(c.augment, c.lr) for c in finetune_candidates(Task("force", 3), specs["gsmini"], cfg)] == [
+      ("none", 1e-4), ("none", 3e-4)]
+  assert finetune_candidates(Task("force", 3), specs["gsmini"], FINETUNE) == [FINETUNE]
+  with pytest.raises(ValueError, match="weight_decay_grid"):
+    default_config("linear", lr_grid=(1e-3,))
+  with pytest.raises(ValueError, match="augment_grid"):
+    dataclasses.replace(FINETUNE, augment_grid=("mixup",))
+
+
+def test_finetuning_selects_the_learning_rate_on_the_validation_fold(tiny_dataset):
+  """A grid of a learning rate that cannot learn in 40 steps and one that can: the first seed
+  trains both, the validation fold picks the one that learns, and every seed runs it."""
+  data = _press_task()
+  store = hpt_store.open_dataset(tiny_dataset)
+  method = probes.scratch_method(ModelConfig.from_config(htt_tiny.get_config().model),
+                                 store.sensor_specs["xela"])
+  cfg = dataclasses.replace(FINETUNE, lr_grid=(1e-8, 1e-3))
+  result, _ = probes.probe(method, data, cfg, [0, 1], log=None)
+  sel = result["selection"]
+  assert sel["chosen"] == {"augment": "none", "lr": 1e-3} and sel["seed"] == 0
+  vals = {c["lr"]: c["val"] for c in sel["candidates"]}
+  assert vals[1e-3] < 0.5 * vals[1e-8]
+  assert [r["lr"] for r in result["per_seed"]] == [1e-3, 1e-3]
+  # Seed 0 reports the chosen candidate's run.
+  assert result["per_seed"][0]["mae_3d"] == sel["candidates"][1]["test"]
+  # Without a validation fold the configured lr runs and nothing is selected.
+  plain, _ = probes.probe(method, dataclasses.replace(data, val=None),
+                          dataclasses.replace(cfg, lr=1e-8), [0], log=None)
+  assert plain["selection"] is None and plain["per_seed"][0]["lr"] == 1e-8
+  assert plain["per_seed"][0]["mae_3d"] == sel["candidates"][0]["test"]

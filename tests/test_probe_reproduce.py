@@ -219,6 +219,9 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
     changes = dict(kv.split("=") for kv in row["variant"].split(",")) if row["variant"] != "base" else {}
     cfg = protocol_config("cpu", "finetune", "classification", True, lr=float(changes.get("lr", 0)) or None,
                           augment=changes.get("augment"))
-    assert dataclasses.asdict(cfg) == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
+    # The rows predate the selection grids (session 22); they ran without them.
+    assert cfg.augment_grid == cfg.lr_grid == ()
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment_grid", "lr_grid")}
+    assert settings == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
   taxel = protocol_config("cpu", "finetune", "classification", False)
   assert (taxel.steps, taxel.lr) == (600, 3e-4)  # the taxel budget, not the optical one

@@ -40,6 +40,13 @@ def markdown(result: dict) -> str:
     if m in s:
       vals = ", ".join(f"{v:.3f}" if m.startswith("mae") else f"{v:.2f}" for v in s[m]["values"])
       lines.append(f"| {METRIC_LABELS[m]} | {fmt(s[m]['mean'], s[m]['std'], m)} | {vals} |")
+  sel = result.get("selection")
+  if sel:
+    lines += ["", f"Selected on the validation fold ({sel['metric']}, seed {sel['seed']}): "
+              f"augment {sel['chosen']['augment']}, lr {sel['chosen']['lr']:g}", "",
+              "| augment | lr | val | test |", "|---|---|---|---|"]
+    lines += [f"| {c['augment']}{'' if c['augmented'] else ' (not applied)'} | {c['lr']:g} | "
+              f"{c['val']:.3f} | {c['test']:.3f} |" for c in sel["candidates"]]
   return "\n".join(lines) + "\n"
 
 

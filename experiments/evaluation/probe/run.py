@@ -26,7 +26,14 @@ import numpy as np
 from experiments.evaluation.probe import metrics as probe_metrics
 from experiments.evaluation.probe import report as probe_report
 from experiments.evaluation.probe.data import TaskData, load_task
-from experiments.evaluation.probe.train import ProbeConfig, default_config, finetune, pooled_features, train_linear
+from experiments.evaluation.probe.train import (
+  ProbeConfig,
+  default_config,
+  finetune,
+  finetune_candidates,
+  pooled_features,
+  train_linear,
+)
 from experiments.runtime import files
 from htt_jax.backbone import Backbone, load_backbone
 from htt_jax.model.htt import HTT, ModelConfig
@@ -100,6 +107,10 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
 
   lp_config: the linear probe that initialises an LP-FT head (cfg.head == "lp"); default
   `default_config("linear")` with cfg's class balance.
+  With finetuning grids (`ProbeConfig.augment_grid`, `lr_grid`) and a validation fold, the first
+  seed finetunes every candidate and the one with the best validation metric is what every seed
+  runs; the result's `selection` lists each candidate's validation (and, for reading only, test)
+  metric.
   """
   task, sensor = data.task, data.sensor
   per_seed, preds = [], []
@@ -109,6 +120,11 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
     lp_config = default_config("linear", class_balance=cfg.class_balance)
   if method.features is not None and cfg.mode != "linear":
     raise ValueError(f"{method.name}: raw-signal features take linear probes only, not {cfg.mode!r}")
+  headline = probe_metrics.HEADLINE[task.name][0]
+  run_cfg = dataclasses.replace(cfg, augment_grid=(), lr_grid=())  # what runs unless selected
+  candidates = (finetune_candidates(task, method.model.spec(sensor), cfg)
+                if cfg.mode == "finetune" and data.val is not None else [run_cfg])
+  selection = None
   for seed in seeds:
     params = method.params_for_seed(seed) if method.params_for_seed is not None else None
     linear_cfg = cfg if cfg.mode == "linear" else lp_config if cfg.head == "lp" else None
@@ -124,22 +140,25 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
                          feats_val=feats.get("val"))
     if cfg.mode == "finetune":
       head = run["head"] if cfg.head == "lp" else None
-      run = finetune(method.model, params, data, cfg, seed, log=None, head_params=head)
+      if selection is None and len(candidates) > 1:
+        run_cfg, run, selection = _select_finetune(method, params, data, candidates, seed, head, log)
+      else:
+        run = finetune(method.model, params, data, run_cfg, seed, log=None, head_params=head)
     m = run["metrics"]
     preds.append(run["y_pred"])
     chosen = ({"weight_decay": run["weight_decay"]} if cfg.mode == "linear"
-              else {"augmented": run["augmented"]})
+              else {"augmented": run["augmented"], "lr": run_cfg.lr})
     per_seed.append({"seed": seed, **m, **chosen, "train_loss_first": run["train_loss_first"],
                      "train_loss_last": run["train_loss_last"], "seconds": round(run["seconds"], 2)})
-    headline = probe_metrics.HEADLINE[task.name][0]
     if log:
-      how = "by val" if "val_metric" in run else "fixed"
+      how = "by val" if "val_metric" in run or selection is not None else "fixed"
       wd = (f", weight decay {run['weight_decay']:g} {how}" if cfg.mode == "linear"
-            else ", augmented" if run["augmented"] else "")
+            else f", lr {run_cfg.lr:g}{', augmented' if run['augmented'] else ''} {how}")
       log(f"  {method.name:>10s} {cfg.mode:8s} {sensor:8s} {task.name:14s} seed {seed}: "
           f"{headline} {m[headline]:.3f}  (loss {run['train_loss_first']:.3f} -> "
           f"{run['train_loss_last']:.3f}{wd}, {run['seconds']:.1f} s)")
-  summary = probe_metrics.summarize([{k: v for k, v in r.items() if k not in ("seconds", "weight_decay", "augmented")}
+  summary = probe_metrics.summarize([{k: v for k, v in r.items()
+                                      if k not in ("seconds", "weight_decay", "augmented", "lr")}
                                      for r in per_seed])
   result = {
       "method": method.name, "backbone": method.source, "task": task.name, "sensor": sensor,
@@ -150,9 +169,32 @@ def probe(method: Method, data: TaskData, cfg: ProbeConfig, seeds, log=print,
                "class_names": list(data.class_names),
                "train_class_counts": (np.bincount(data.train.y, minlength=data.task.out_dim).tolist()
                                       if task.kind == "classify" else None)},
-      "per_seed": per_seed, "summary": summary, "seconds": round(time.perf_counter() - t0, 1),
+      "per_seed": per_seed, "summary": summary, "selection": selection,
+      "seconds": round(time.perf_counter() - t0, 1),
   }
   return result, preds
+
+
+def _select_finetune(method: Method, params, data: TaskData, candidates: list[ProbeConfig], seed: int,
+                     head, log=None) -> tuple[ProbeConfig, dict, dict]:
+  """Finetunes every candidate for `seed`; returns the best on the validation fold, its run, and
+  the record of the choice."""
+  headline, lower = probe_metrics.HEADLINE[data.task.name]
+  runs = []
+  for c in candidates:
+    runs.append(finetune(method.model, params, data, c, seed, head_params=head, predict_val=True))
+    if log:
+      log(f"  {method.name:>10s} candidate augment {c.augment}, lr {c.lr:g}: validation {headline} "
+          f"{runs[-1]['val_metrics'][headline]:.3f} ({runs[-1]['seconds']:.1f} s)")
+  scores = [r["val_metrics"][headline] for r in runs]
+  best = int(np.argmin(scores) if lower else np.argmax(scores))
+  seconds = sum(r["seconds"] for r in runs)
+  record = {"seed": seed, "metric": headline, "seconds": round(seconds, 2),
+            "chosen": {"augment": candidates[best].augment, "lr": candidates[best].lr},
+            "candidates": [{"augment": c.augment, "augmented": r["augmented"], "lr": c.lr,
+                            "val": r["val_metrics"][headline], "test": r["metrics"][headline]}
+                           for c, r in zip(candidates, runs)]}
+  return candidates[best], {**runs[best], "seconds": seconds}, record
 
 
 def write_result(out_dir, result: dict, data: TaskData, preds: list) -> Path:

@@ -76,6 +76,12 @@ class ProbeConfig:
       much each feature varies across the window, an energy blind to where in the window it
       is, which is what the optical sensors' object signal is (the gel image's power spectrum;
       BUILD_NOTES "Pretraining pays off").
+    augment_grid, lr_grid: finetune only: if either is not empty, the augmentations and peak
+      learning rates (every pair of the two; an empty grid is `augment` / `lr` alone) to select
+      from on the validation fold: the first seed trains one model per pair and the pair whose
+      validation metric is best is the one every seed reports (`finetune_candidates`). Pairs
+      that train the same way (an augmentation this task or sensor never applies) count once.
+      Without a validation fold `augment` and `lr` are used.
   """
 
   mode: str = "finetune"
@@ -91,6 +97,8 @@ class ProbeConfig:
   head: str = "mlp"
   augment: str = "none"
   pool: str = "mean"
+  augment_grid: tuple[str, ...] = ()
+  lr_grid: tuple[float, ...] = ()
 
   def __post_init__(self):
     if self.mode not in ("linear", "finetune"):
@@ -99,6 +107,13 @@ class ProbeConfig:
       raise ValueError(f"class_balance must be one of {BALANCE}, got {self.class_balance!r}")
     if self.augment not in AUGMENTS:
       raise ValueError(f"probe augment must be one of {AUGMENTS}, got {self.augment!r}")
+    if any(a not in AUGMENTS for a in self.augment_grid):
+      raise ValueError(f"probe augment_grid values must be in {AUGMENTS}, got {self.augment_grid}")
+    if any(not lr > 0 for lr in self.lr_grid):
+      raise ValueError(f"probe lr_grid values must be > 0, got {self.lr_grid}")
+    if (self.augment_grid or self.lr_grid) and self.mode != "finetune":
+      raise ValueError("probe augment_grid / lr_grid select a finetuning protocol; for a linear "
+                       "probe use weight_decay_grid")
     if self.pool not in POOLS:
       raise ValueError(f"probe pool must be one of {POOLS}, got {self.pool!r}")
     if self.head not in ("mlp", "lp"):
@@ -142,6 +157,21 @@ def augments(task: Task, spec, cfg: ProbeConfig) -> bool:
   """Whether `cfg.augment` transforms this task's windows of sensor `spec` (ProbeConfig.augment)."""
   return (cfg.augment == "dihedral" and task.name in ("classification", "slip")
           and (spec.is_optical or spec.name in TAXEL_GRIDS))
+
+
+def finetune_candidates(task: Task, spec, cfg: ProbeConfig) -> list[ProbeConfig]:
+  """The finetuning settings `cfg.augment_grid` x `cfg.lr_grid` select from (grids cleared), in
+  grid order; one per distinct way of training (`augments` decides whether an augmentation
+  applies to this task and sensor). Without grids: [cfg]."""
+  out, seen = [], set()
+  for augment in cfg.augment_grid or (cfg.augment,):
+    for lr in cfg.lr_grid or (cfg.lr,):
+      cand = dataclasses.replace(cfg, augment=augment, lr=lr, augment_grid=(), lr_grid=())
+      key = (augments(task, spec, cand), lr)
+      if key not in seen:
+        seen.add(key)
+        out.append(cand)
+  return out
 
 
 def augment_batch(spec, x: np.ndarray, norm_stats, rng: np.random.Generator) -> np.ndarray:
@@ -302,10 +332,11 @@ def _finetune_step_fn(model: HTT, sensor: str, task: Task, cfg: ProbeConfig):
 
 
 def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig, seed: int,
-             log=None, head_params=None) -> dict:
+             log=None, head_params=None, predict_val: bool = False) -> dict:
   """Trains E_i + T + head from `backbone_params` ({'encoders', 'trunk'}; copied, not changed).
 
   head_params: the initial head (cfg.head == "lp": the linear probe's `head`); default fresh.
+  predict_val: also predict the validation fold (`y_pred_val`, `val_metrics`).
   Returns metrics on the test fold, predictions, the loss curve and the trained parameters.
   """
   task, sensor = data.task, data.sensor
@@ -340,10 +371,18 @@ def finetune(model: HTT, backbone_params: dict, data: TaskData, cfg: ProbeConfig
   if not np.all(np.isfinite(losses)):
     raise FloatingPointError(f"finetune {sensor}/{task.name} seed {seed}: non-finite loss at step "
                              f"{int(np.argmin(np.isfinite(losses)))}")
-  pooled = pooled_features(model, params, sensor, data.test.x, cfg.eval_batch, cfg.pool)
-  out = head.apply({"params": params["head"]}, jnp.asarray(pooled))
-  y_pred = targets.decode(task, out)
-  return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred,
+  def predict(x: np.ndarray) -> np.ndarray:
+    pooled = pooled_features(model, params, sensor, x, cfg.eval_batch, cfg.pool)
+    return targets.decode(task, head.apply({"params": params["head"]}, jnp.asarray(pooled)))
+
+  y_pred = predict(data.test.x)
+  val = {}
+  if predict_val:
+    if data.val is None:
+      raise ValueError(f"finetune {sensor}/{task.name}: predict_val, but the split has no validation fold")
+    y_val = predict(data.val.x)
+    val = {"y_pred_val": y_val, "val_metrics": metrics_of(data, y_val, fold="val")}
+  return {"seed": seed, "metrics": metrics_of(data, y_pred), "y_pred": y_pred, **val,
           "train_loss_first": float(losses[: max(1, len(losses) // 20)].mean()),
           "train_loss_last": float(losses[-max(1, len(losses) // 20):].mean()),
           "seconds": time.perf_counter() - t0, "augmented": augmented, "params": params}
