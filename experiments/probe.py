@@ -40,6 +40,17 @@ flags.DEFINE_list("augment_grid", None,
                   "(with --lr_grid: every pair; the first seed trains each, all seeds run the best)")
 flags.DEFINE_list("lr_grid", None, "finetune: peak learning rates to select from on the validation "
                   "fold, e.g. 1e-4,3e-4")
+
+
+def _numbers(values) -> bool:
+  try:
+    return values is None or all(float(v) > 0 for v in values)
+  except ValueError:
+    return False
+
+
+flags.register_validator("lr_grid", _numbers, "--lr_grid takes positive numbers separated by commas, "
+                         "e.g. 1e-4,3e-4")
 flags.DEFINE_enum("protocol", None, ["cpu", "paper", "tiny"],
                   "start from `experiments.reproduce --scale PROTOCOL`'s probe settings for this mode, "
                   "task and sensor (LP-FT head, warm-up, weight decay, ...); the flags above that are "

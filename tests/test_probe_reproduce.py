@@ -225,3 +225,14 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
     assert settings == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
   taxel = protocol_config("cpu", "finetune", "classification", False)
   assert (taxel.steps, taxel.lr) == (600, 3e-4)  # the taxel budget, not the optical one
+  # E30 (session 22): `--protocol cpu --augment_grid none,dihedral --lr_grid A,B`.
+  rows = [json.loads(line) for line in
+          Path("benchmarks/results/diagnosis/e30_finetune_selection.jsonl").read_text().splitlines()]
+  assert len(rows) == 8
+  for row in rows:
+    optical = row["sensor"] in ("gsmini", "dtact9")
+    cfg = protocol_config("cpu", "finetune", "classification", optical, augment_grid=("none", "dihedral"),
+                          lr_grid=(1e-4, 3e-4) if optical else (3e-4, 1e-3))
+    assert dataclasses.asdict(cfg) == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
+    best = max(row["selection"]["candidates"], key=lambda c: c["val"])  # the first of ties, as argmax
+    assert row["selection"]["chosen"] == {"augment": best["augment"], "lr": best["lr"]}
