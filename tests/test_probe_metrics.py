@@ -91,3 +91,10 @@ def test_renormalize_equals_normalising_with_the_other_statistics():
   b = (np.array([0.0, -1.0, 4.0], np.float32), np.array([3.0, 0.25, 1.0], np.float32))
   np.testing.assert_allclose(renormalize((raw - a[0]) / a[1], a, b), (raw - b[0]) / b[1],
                              rtol=1e-5, atol=1e-5)
+
+
+def test_best_index_is_lowest_for_force_highest_otherwise_and_first_of_ties():
+  from experiments.evaluation.probe.metrics import best_index
+  assert best_index("force", [1.2, 0.9, 0.9, 1.5]) == 1
+  assert best_index("classification", [30.0, 41.0, 41.0, 12.0]) == 1
+  assert best_index("slip", [50.0, 49.0]) == 0

@@ -212,8 +212,13 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
   from experiments.evaluation.probe.train import default_config
   assert protocol_config(None, "finetune", "force", False, lr=None, augment="dihedral") == \
       default_config("finetune", augment="dihedral")
-  rows = [json.loads(line) for line in
-          Path("benchmarks/results/diagnosis/e28_finetune_knobs.jsonl").read_text().splitlines()]
+  def recorded(name):  # the rows of a JSON-lines record in benchmarks/results/diagnosis/
+    return [json.loads(line) for line in Path(f"benchmarks/results/diagnosis/{name}").read_text().splitlines()]
+
+  def settings_of(row):  # a row's config as ProbeConfig fields (JSON made the tuples lists)
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}
+
+  rows = recorded("e28_finetune_knobs.jsonl")
   assert len(rows) == 10  # GSMini 7, 9DTact 3
   for row in rows:
     changes = dict(kv.split("=") for kv in row["variant"].split(",")) if row["variant"] != "base" else {}
@@ -222,17 +227,16 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
     # The rows predate the selection grids (session 22); they ran without them.
     assert cfg.augment_grid == cfg.lr_grid == ()
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment_grid", "lr_grid")}
-    assert settings == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
+    assert settings == settings_of(row), row
   taxel = protocol_config("cpu", "finetune", "classification", False)
   assert (taxel.steps, taxel.lr) == (600, 3e-4)  # the taxel budget, not the optical one
   # E30 (session 22): `--protocol cpu --augment_grid none,dihedral --lr_grid A,B`.
-  rows = [json.loads(line) for line in
-          Path("benchmarks/results/diagnosis/e30_finetune_selection.jsonl").read_text().splitlines()]
+  rows = recorded("e30_finetune_selection.jsonl")
   assert len(rows) == 8
   for row in rows:
     optical = row["sensor"] in ("gsmini", "dtact9")
     cfg = protocol_config("cpu", "finetune", "classification", optical, augment_grid=("none", "dihedral"),
                           lr_grid=(1e-4, 3e-4) if optical else (3e-4, 1e-3))
-    assert dataclasses.asdict(cfg) == {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}, row
+    assert dataclasses.asdict(cfg) == settings_of(row), row
     best = max(row["selection"]["candidates"], key=lambda c: c["val"])  # the first of ties, as argmax
     assert row["selection"]["chosen"] == {"augment": best["augment"], "lr": best["lr"]}

@@ -18,6 +18,13 @@ FORCE_AXES = ("x", "y", "z")
 HEADLINE = {"classification": ("accuracy", False), "force": ("mae_3d", True), "slip": ("macro_f1", False)}
 
 
+def best_index(task: str, scores) -> int:
+  """Index of the best of `scores` of `task`'s headline metric (lowest for force, highest
+  otherwise); the first of ties. What a validation fold selects with."""
+  scores = np.asarray(scores, np.float64)
+  return int(np.argmin(scores) if HEADLINE[task][1] else np.argmax(scores))
+
+
 def confusion_matrix(y_true, y_pred, num_classes: int) -> np.ndarray:
   """[num_classes, num_classes] int64 counts; rows are true classes, columns predictions."""
   y_true = np.asarray(y_true, np.int64).reshape(-1)

@@ -179,15 +179,14 @@ def _select_finetune(method: Method, params, data: TaskData, candidates: list[Pr
                      head, log=None) -> tuple[ProbeConfig, dict, dict]:
   """Finetunes every candidate for `seed`; returns the best on the validation fold, its run, and
   the record of the choice."""
-  headline, lower = probe_metrics.HEADLINE[data.task.name]
+  headline = probe_metrics.HEADLINE[data.task.name][0]
   runs = []
   for c in candidates:
     runs.append(finetune(method.model, params, data, c, seed, head_params=head, predict_val=True))
     if log:
       log(f"  {method.name:>10s} candidate augment {c.augment}, lr {c.lr:g}: validation {headline} "
           f"{runs[-1]['val_metrics'][headline]:.3f} ({runs[-1]['seconds']:.1f} s)")
-  scores = [r["val_metrics"][headline] for r in runs]
-  best = int(np.argmin(scores) if lower else np.argmax(scores))
+  best = probe_metrics.best_index(data.task.name, [r["val_metrics"][headline] for r in runs])
   seconds = sum(r["seconds"] for r in runs)
   record = {"seed": seed, "metric": headline, "seconds": round(seconds, 2),
             "chosen": {"augment": candidates[best].augment, "lr": candidates[best].lr},

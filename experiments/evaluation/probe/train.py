@@ -274,15 +274,14 @@ def train_linear(data: TaskData, feats_train: np.ndarray, feats_test: np.ndarray
   if not cfg.weight_decay_grid or feats_val is None:
     run = {**_fit_linear(data, feats_train, feats_test, cfg, seed), "weight_decay": cfg.weight_decay}
   else:
-    metric, lower = probe_metrics.HEADLINE[data.task.name]
-    n_val, best = len(feats_val), None
+    metric = probe_metrics.HEADLINE[data.task.name][0]
+    n_val, runs = len(feats_val), []
     for wd in cfg.weight_decay_grid:
       run = _fit_linear(data, feats_train, np.concatenate([feats_val, feats_test]),
                         dataclasses.replace(cfg, weight_decay=wd, weight_decay_grid=()), seed)
       score = metrics_of(data, run["y_pred"][:n_val], fold="val")[metric]
-      if best is None or (score < best["val_metric"] if lower else score > best["val_metric"]):
-        best = {**run, "y_pred": run["y_pred"][n_val:], "weight_decay": wd, "val_metric": score}
-    run = best
+      runs.append({**run, "y_pred": run["y_pred"][n_val:], "weight_decay": wd, "val_metric": score})
+    run = runs[probe_metrics.best_index(data.task.name, [r["val_metric"] for r in runs])]
   return {**run, "metrics": metrics_of(data, run["y_pred"]), "seconds": time.perf_counter() - t0}
 
 
