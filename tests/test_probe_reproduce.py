@@ -197,8 +197,25 @@ def test_task_steps_give_one_task_its_own_finetuning_budget():
     assert cfg.steps == steps > base.steps
     assert cfg.warmup_steps / cfg.steps == pytest.approx(base.warmup_steps / base.steps)
     assert dataclasses.replace(cfg, steps=base.steps, warmup_steps=base.warmup_steps) == base
-    assert scale.probe_config("finetune", optical, "force") == base
+    assert scale.probe_config("finetune", optical, "slip") == base
   assert scale.probe_config("linear", True, task) == scale.linear
+
+
+def test_task_lr_gives_one_task_its_own_learning_rate():
+  """The cpu scale finetunes force at lr 1e-3 on both families (E29), and nothing else about
+  force, classification or slip changes with it."""
+  import dataclasses
+
+  from experiments.evaluation.reproduce.run import SCALES
+  scale = SCALES["cpu"]
+  assert scale.task_lr == (("force", 1e-3, 1e-3),)
+  for optical, base in ((False, scale.finetune), (True, scale.finetune_optical)):
+    force = scale.probe_config("finetune", optical, "force")
+    assert force.lr == 1e-3 != base.lr
+    assert dataclasses.replace(force, lr=base.lr) == base
+    assert scale.probe_config("finetune", optical, "slip") == base
+    assert scale.probe_config("finetune", optical, "classification").lr == base.lr
+  assert scale.probe_config("linear", False, "force") == scale.linear
 
 
 def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place():

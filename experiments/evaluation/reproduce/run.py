@@ -50,6 +50,7 @@ class Scale:
       taxel step on a CPU); every method of a sensor gets the same budget.
     task_steps: ((task, taxel steps, optical steps), ...): a task finetuned for other step
       counts than `finetune` / `finetune_optical` say (warm-up kept at the same fraction).
+    task_lr: ((task, taxel lr, optical lr), ...): a task finetuned at other peak learning rates.
     adapt: adaptation of the unseen sensor's encoder.
     unseen_sensor, zero_shot_from: the held-out sensor and the encoder it borrows zero-shot.
     unseen_episodes_per_object: its simulated classification grasps per object (None: preset's).
@@ -73,6 +74,7 @@ class Scale:
   unseen_episodes_per_object: int | None = None
   unseen_finetune_tasks: tuple = TASKS
   task_steps: tuple = ()
+  task_lr: tuple = ()
 
   def probe_config(self, mode: str, optical: bool, task: str | None = None) -> ProbeConfig:
     if mode == "linear":
@@ -82,6 +84,9 @@ class Scale:
       if name == task:
         steps = optical_steps if optical else taxel_steps
         cfg = dataclasses.replace(cfg, steps=steps, warmup_steps=round(cfg.warmup_steps * steps / cfg.steps))
+    for name, taxel_lr, optical_lr in self.task_lr:
+      if name == task:
+        cfg = dataclasses.replace(cfg, lr=optical_lr if optical else taxel_lr)
     return cfg
 
 
@@ -103,6 +108,8 @@ class Scale:
 # turns (`augment="dihedral"`, taxel grids with their vectors): at 1,000 steps +9.5 points for
 # Scratch and +14.7 for a pretrained backbone on 9DTact, +4.6 for Scratch on Xela (BUILD_NOTES,
 # issue 18).
+# Force is finetuned at lr 1e-3 on every sensor (E29, 3 seeds: against 3e-4 taxel / 1e-4 optical
+# every method's 3-D MAE is 0.1-0.3 N lower on all four sensors).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
@@ -114,6 +121,7 @@ SCALES = {
                                      augment="dihedral"),
         unseen_finetune_tasks=("classification",),
         task_steps=(("classification", 600, 240),),
+        task_lr=(("force", 1e-3, 1e-3),),
         adapt=AdaptConfig(steps=300, batch_size=32, lr=5e-4, warmup_steps=30),
         unseen_episodes_per_object=None),
     # Smoke test of the whole machinery in minutes (numbers mean nothing).

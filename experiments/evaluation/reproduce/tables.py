@@ -149,6 +149,8 @@ def all_tables(results, sensors, meta) -> str:
       f"{fto['batch_size']} at lr {fto['lr']:g} for optical ones"
       + "".join(f"; {task} {taxel} (taxel) / {optical} (optical) steps"
                 for task, taxel, optical in scale.get("task_steps") or ())
+      + "".join(f"; {task} at lr {taxel:g} (taxel) / {optical:g} (optical)"
+                for task, taxel, optical in scale.get("task_lr") or ())
       + f". Linear probe (frozen "
       f"backbone, standardised mean-pooled tokens): {scale['linear_seeds']} seeds x {lin['steps']} "
       f"steps x {lin['batch_size']}; Raw-signal statistics = the same linear probe on pose-invariant "
