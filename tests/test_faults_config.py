@@ -137,7 +137,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   del saved["mae_summary_standardise"], saved["mae_summary_weight"]
   del saved["model"]["summary_texture"], saved["model"]["summary_image_power"]
   del saved["model"]["summary_load_shape"], saved["model"]["taxel_tokens"], saved["model"]["taxel_time_tokens"]
-  del saved["model"]["optical_patch_size"]
+  del saved["model"]["optical_patch_size"], saved["model"]["encoder_out_norm"]
   (tmp_path / "config.json").write_text(json.dumps(saved))
   cfg = read_workdir_config(tmp_path)
   validate(cfg, num_devices=1, process_count=1)
@@ -147,7 +147,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   assert cfg.mae_summary_weight == 1.0
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False
   assert cfg.model.summary_load_shape is False and cfg.model.taxel_tokens == "time" and cfg.model.taxel_time_tokens == 1
-  assert cfg.model.optical_patch_size == 0
+  assert cfg.model.optical_patch_size == 0 and cfg.model.encoder_out_norm is False
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 
 

@@ -203,9 +203,10 @@ def test_task_steps_give_one_task_its_own_finetuning_budget():
 
 def test_task_lr_gives_one_task_its_own_learning_rate():
   """The cpu scale finetunes force at lr 1e-3 on both families (E29), and nothing else about
-  force, classification or slip changes with it."""
+  force, classification or slip changes with it; `experiments.probe --protocol cpu` runs it."""
   import dataclasses
 
+  from experiments.evaluation.probe.run import protocol_config
   from experiments.evaluation.reproduce.run import SCALES
   scale = SCALES["cpu"]
   assert scale.task_lr == (("force", 1e-3, 1e-3),)
@@ -213,6 +214,8 @@ def test_task_lr_gives_one_task_its_own_learning_rate():
     force = scale.probe_config("finetune", optical, "force")
     assert force.lr == 1e-3 != base.lr
     assert dataclasses.replace(force, lr=base.lr) == base
+    assert protocol_config("cpu", "finetune", "force", optical) == force
+    assert protocol_config("cpu", "finetune", "force", optical, lr=3e-4).lr == 3e-4
     assert scale.probe_config("finetune", optical, "slip") == base
     assert scale.probe_config("finetune", optical, "classification").lr == base.lr
   assert scale.probe_config("linear", False, "force") == scale.linear

@@ -7,7 +7,7 @@ import pytest
 
 from experiments.configs import htt_tiny
 from htt_jax.model import summaries, tokenizers
-from htt_jax.model.htt import HTT, ModelConfig
+from htt_jax.model.htt import HTT, ModelConfig, all_ids
 from htt_jax.pretraining import losses, optimizer
 from htt_jax.pretraining import train_step as ts
 from htt_jax.pretraining.synthetic_batch import synthetic_batch
@@ -429,3 +429,37 @@ def test_mae_mask_ratio_switch_sets_how_many_tokens_a_family_masks():
   a, b = ts.mae_losses(default, params, x, jax.random.key(3)), ts.mae_losses(model, params, x, jax.random.key(3))
   for sensor in a:
     assert (float(a[sensor]) == float(b[sensor])) != model.spec(sensor).is_optical, sensor
+
+
+def test_encoder_out_norm_puts_every_sensor_s_tokens_at_one_scale_whatever_the_encoder_weights(setup):
+  """`model.encoder_out_norm`: each encoder ends in a layer norm (its own params), so its tokens
+  have zero mean and unit variance over the features at init, and scaling the encoder's patch
+  projection leaves them unchanged; without it the tokens scale with the projection. The step
+  still trains every part."""
+  _, model, _, x = setup
+  normed = _with(model, encoder_out_norm=True)
+  params = normed.init(jax.random.key(0))
+  plain_params = model.init(jax.random.key(0))
+  assert "out_norm" not in plain_params["encoders"]["xela"]
+
+  def tokens(m, p, sensor):
+    patches = tokenizers.patchify(m.spec(sensor), x[sensor])
+    return np.asarray(m.encode_tokens(p, sensor, patches, all_ids(patches.shape[0], patches.shape[1])))
+
+  def scaled(p, sensor, c):
+    p = jax.tree.map(lambda a: a, p)
+    p["encoders"][sensor]["patch_embed"] = jax.tree.map(lambda a: a * c, p["encoders"][sensor]["patch_embed"])
+    return p
+
+  for sensor in [s.name for s in model.specs]:
+    assert set(params["encoders"][sensor]["out_norm"]) == {"scale", "bias"}
+    z = tokens(normed, params, sensor)
+    np.testing.assert_allclose(z.mean(-1), 0.0, atol=1e-4)
+    np.testing.assert_allclose(z.std(-1), 1.0, rtol=1e-3)
+    big = tokens(normed, scaled(params, sensor, 100.0), sensor)
+    np.testing.assert_allclose(big.std(-1), 1.0, rtol=1e-3)
+    raw, raw_big = tokens(model, plain_params, sensor), tokens(model, scaled(plain_params, sensor, 100.0), sensor)
+    assert np.linalg.norm(raw_big) > 3 * np.linalg.norm(raw), sensor
+  grads = jax.grad(lambda p: _mean(ts.mae_losses(normed, p, x, jax.random.key(1))))(params)
+  for sensor in params["encoders"]:
+    _assert_every_leaf_nonzero(grads["encoders"][sensor]["out_norm"], f"encoders/{sensor}/out_norm")

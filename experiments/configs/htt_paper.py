@@ -47,6 +47,9 @@ def get_config(arg=None):
   # Paper appendix Patching (0: the registry's 16 x 16-pixel optical patches); a side in pixels
   # sets every optical sensor's patches (image_size must be a multiple of it).
   c.model.optical_patch_size = 0
+  # Not in the paper (False): a layer norm at the end of every encoder E_i (DESIGN §3's encoder
+  # is patch projection + positions + blocks), so the trunk sees each sensor's tokens at one scale.
+  c.model.encoder_out_norm = False
 
   c.batch_size = 256  # appendix Optimization: "batch size 256 paired samples per step"
   c.total_steps = 50_000  # appendix Phased schedule: "A total of 50,000 training steps"

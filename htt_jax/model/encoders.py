@@ -15,7 +15,8 @@ class Encoder(nn.Module):
   """Embeds the tokens `ids` of one sensor's window.
 
   __call__(patches_BxKxP, ids_BxK) -> tokens_BxKxD, where patches are the raw patch values of
-  the tokens named by ids (visible tokens for MAE, all tokens for the full pass).
+  the tokens named by ids (visible tokens for MAE, all tokens for the full pass); with
+  out_norm, layer-normalised (`ModelConfig.encoder_out_norm`).
   """
 
   spec: SensorSpec
@@ -25,6 +26,7 @@ class Encoder(nn.Module):
   num_heads: int
   mlp_ratio: float = 4.0
   dtype_mm: Any = jnp.float32
+  out_norm: bool = False
 
   @nn.compact
   def __call__(self, patches_BxKxP, ids_BxK):
@@ -33,4 +35,6 @@ class Encoder(nn.Module):
     x = x + pos_NxD[ids_BxK]
     for i in range(self.depth):
       x = blocks.Block(self.dim, self.num_heads, self.mlp_ratio, self.dtype_mm, name=f"block{i}")(x)
+    if self.out_norm:
+      x = blocks.layer_norm("out_norm")(x)
     return x

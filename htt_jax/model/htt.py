@@ -69,6 +69,9 @@ class ModelConfig:
   # Not in the paper (0: the registry's 16 px for every optical sensor): the side in pixels of
   # an optical sensor's spatial patches, so that image_size and tokens per window vary apart.
   optical_patch_size: int = 0
+  # Not in the paper (False): each encoder ends in a layer norm, so every sensor's tokens enter
+  # the trunk at the same scale however large pretraining made its encoder's outputs.
+  encoder_out_norm: bool = False
 
   def __post_init__(self):
     if self.taxel_tokens not in ("time", "taxel"):
@@ -150,7 +153,8 @@ class HTT:
 
   def encoder_module(self, sensor: str) -> Encoder:
     spec = self.spec(sensor)
-    return Encoder(spec, self._image_size(spec), depth=self.config.encoder_depth(spec), **self._common())
+    return Encoder(spec, self._image_size(spec), depth=self.config.encoder_depth(spec),
+                   out_norm=self.config.encoder_out_norm, **self._common())
 
   def trunk_module(self) -> Trunk:
     return Trunk(depth=self.config.trunk_depth, **self._common())

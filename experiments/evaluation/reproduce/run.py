@@ -108,8 +108,9 @@ class Scale:
 # turns (`augment="dihedral"`, taxel grids with their vectors): at 1,000 steps +9.5 points for
 # Scratch and +14.7 for a pretrained backbone on 9DTact, +4.6 for Scratch on Xela (BUILD_NOTES,
 # issue 18).
-# Force is finetuned at lr 1e-3 on every sensor (E29, 3 seeds: against 3e-4 taxel / 1e-4 optical
-# every method's 3-D MAE is 0.1-0.3 N lower on all four sensors).
+# Force is finetuned at lr 1e-3 on every sensor (E29, 3 seeds: every method's 3-D MAE is 0.1-0.3 N
+# lower than at 3e-4 taxel / 1e-4 optical on all four sensors; E31: selecting between 1e-3 and
+# 3e-3 on the validation fold picks 1e-3 for every method and sensor).
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
