@@ -123,6 +123,8 @@ def torch_flags(model, cfg) -> list[str]:
   if any(s.taxel_tokens != "time" for s in taxel):
     raise ValueError("the peer tokenizes taxel windows along time only; this config has "
                      f"model.taxel_tokens={model.config.taxel_tokens!r}")
+  if model.config.encoder_out_norm:
+    raise ValueError("the peer's encoders end without a layer norm; this config has model.encoder_out_norm=True")
   for group, keys in ((optical, ("frames_per_window", "patch_time", "patch_size")), (taxel, ("patch_time",))):
     for key in keys:
       if len({getattr(s, key) for s in group}) != 1:

@@ -189,3 +189,11 @@ def test_a_config_with_taxel_tokens_is_refused_the_peer_has_none():
   cfg.model.taxel_tokens = "taxel"
   with pytest.raises(ValueError, match="taxel_tokens='taxel'"):
     versus.torch_flags(build_model(cfg), cfg)
+
+
+def test_a_config_with_encoder_out_norm_is_refused_the_peer_has_none():
+  from experiments.training.model_summary import build_model
+  cfg = versus.load_config("cpu")
+  cfg.model.encoder_out_norm = True
+  with pytest.raises(ValueError, match="encoder_out_norm=True"):
+    versus.torch_flags(build_model(cfg), cfg)
