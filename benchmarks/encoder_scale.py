@@ -54,13 +54,11 @@ def token_stats(model, params, sensor: str, x: np.ndarray) -> dict:
   """Mean token norm and participation ratio after the encoder and after the trunk."""
   import jax.numpy as jnp
 
-  from htt_jax.model import tokenizers
-  from htt_jax.model.htt import all_ids
+  from benchmarks.readout import depth_tokens
 
-  patches = tokenizers.patchify(model.spec(sensor), jnp.asarray(x))
-  enc = model.encode_tokens(params, sensor, patches, all_ids(patches.shape[0], patches.shape[1]))
+  tokens = depth_tokens(model, params, sensor, jnp.asarray(x))
   out = {}
-  for where, z in (("encoder", enc), ("trunk", model.trunk(params, enc))):
+  for where, z in (("encoder", tokens["enc"]), ("trunk", tokens["final"])):
     tokens = np.asarray(z).reshape(-1, z.shape[-1])
     out[where] = {"token_norm": round(float(np.linalg.norm(tokens, axis=1).mean()), 3),
                   "participation_ratio": round(participation_ratio(tokens), 2)}

@@ -434,8 +434,9 @@ def test_mae_mask_ratio_switch_sets_how_many_tokens_a_family_masks():
 def test_encoder_out_norm_puts_every_sensor_s_tokens_at_one_scale_whatever_the_encoder_weights(setup):
   """`model.encoder_out_norm`: each encoder ends in a layer norm (its own params), so its tokens
   have zero mean and unit variance over the features at init, and scaling the encoder's patch
-  projection leaves them unchanged; without it the tokens scale with the projection. The step
+  and output projections leaves them unchanged; without it the tokens scale with the projection. The step
   still trains every part."""
+  from benchmarks.encoder_scale import scaled_encoder
   _, model, _, x = setup
   normed = _with(model, encoder_out_norm=True)
   params = normed.init(jax.random.key(0))
@@ -446,19 +447,15 @@ def test_encoder_out_norm_puts_every_sensor_s_tokens_at_one_scale_whatever_the_e
     patches = tokenizers.patchify(m.spec(sensor), x[sensor])
     return np.asarray(m.encode_tokens(p, sensor, patches, all_ids(patches.shape[0], patches.shape[1])))
 
-  def scaled(p, sensor, c):
-    p = jax.tree.map(lambda a: a, p)
-    p["encoders"][sensor]["patch_embed"] = jax.tree.map(lambda a: a * c, p["encoders"][sensor]["patch_embed"])
-    return p
-
   for sensor in [s.name for s in model.specs]:
     assert set(params["encoders"][sensor]["out_norm"]) == {"scale", "bias"}
     z = tokens(normed, params, sensor)
     np.testing.assert_allclose(z.mean(-1), 0.0, atol=1e-4)
     np.testing.assert_allclose(z.std(-1), 1.0, rtol=1e-3)
-    big = tokens(normed, scaled(params, sensor, 100.0), sensor)
+    big = tokens(normed, scaled_encoder(params, sensor, 100.0), sensor)
     np.testing.assert_allclose(big.std(-1), 1.0, rtol=1e-3)
-    raw, raw_big = tokens(model, plain_params, sensor), tokens(model, scaled(plain_params, sensor, 100.0), sensor)
+    raw = tokens(model, plain_params, sensor)
+    raw_big = tokens(model, scaled_encoder(plain_params, sensor, 100.0), sensor)
     assert np.linalg.norm(raw_big) > 3 * np.linalg.norm(raw), sensor
   grads = jax.grad(lambda p: _mean(ts.mae_losses(normed, p, x, jax.random.key(1))))(params)
   for sensor in params["encoders"]:

@@ -80,14 +80,21 @@ class Scale:
     if mode == "linear":
       return self.linear
     cfg = self.finetune_optical if optical and self.finetune_optical is not None else self.finetune
-    for name, taxel_steps, optical_steps in self.task_steps:
-      if name == task:
-        steps = optical_steps if optical else taxel_steps
-        cfg = dataclasses.replace(cfg, steps=steps, warmup_steps=round(cfg.warmup_steps * steps / cfg.steps))
-    for name, taxel_lr, optical_lr in self.task_lr:
-      if name == task:
-        cfg = dataclasses.replace(cfg, lr=optical_lr if optical else taxel_lr)
+    steps = _for_task(self.task_steps, task, optical)
+    if steps is not None:
+      cfg = dataclasses.replace(cfg, steps=steps, warmup_steps=round(cfg.warmup_steps * steps / cfg.steps))
+    lr = _for_task(self.task_lr, task, optical)
+    if lr is not None:
+      cfg = dataclasses.replace(cfg, lr=lr)
     return cfg
+
+
+def _for_task(entries, task: str | None, optical: bool):
+  """The taxel or optical value of `task`'s entry in ((task, taxel, optical), ...); None if none."""
+  for name, taxel, optical_value in entries:
+    if name == task:
+      return optical_value if optical else taxel
+  return None
 
 
 # CPU budget (2 idle cores, 90 minutes; the last run's phases are in BUILD_NOTES, "Downstream"):
