@@ -102,6 +102,9 @@ IMPOSSIBLE = {
     "data.augment": ["mixup", ""],
     "mae_spectral_weight": [-1.0, math.nan],
     "mae_summary_weight": [-0.5, math.inf],
+    "mae_encoder_l2_weight": [-1e-3, math.nan],
+    "mae_encoder_l2_families": [["taxel", "taxel"], ["array"]],
+    "mae_norm_pix_families": [["optical", "optical"], ["pixel"]],
     "data.preset": ["huge"],  # data.root is empty in the tiny config: the preset is used
     "sensors": [["xela", "nope", "tac02", "gsmini"], [], ["xela", "xela", "tac02", "gsmini"]],
     "pairs": [[], [["xela", "xela"]], [["xela", "nope"]], [["xela", "dtact9", "gsmini"]],
@@ -135,6 +138,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
   del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
   del saved["mae_summary_standardise"], saved["mae_summary_weight"]
+  del saved["mae_encoder_l2_weight"], saved["mae_encoder_l2_families"]
   del saved["model"]["summary_texture"], saved["model"]["summary_image_power"]
   del saved["model"]["summary_load_shape"], saved["model"]["taxel_tokens"], saved["model"]["taxel_time_tokens"]
   del saved["model"]["optical_patch_size"], saved["model"]["encoder_out_norm"]
@@ -144,7 +148,8 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
   assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0} and cfg.mae_taxel_drop == 0.0
   assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none" and cfg.mae_summary_standardise is False
-  assert cfg.mae_summary_weight == 1.0
+  assert cfg.mae_summary_weight == 1.0 and cfg.mae_encoder_l2_weight == 0.0
+  assert tuple(cfg.mae_encoder_l2_families) == ("taxel",)
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False
   assert cfg.model.summary_load_shape is False and cfg.model.taxel_tokens == "time" and cfg.model.taxel_time_tokens == 1
   assert cfg.model.optical_patch_size == 0 and cfg.model.encoder_out_norm is False

@@ -161,6 +161,33 @@ def test_spectral_weight_adds_the_spectral_loss_to_the_optical_mae_only(setup):
     np.testing.assert_allclose(float(spectral[sensor]), float(plain[sensor]) + 0.5 * float(term), rtol=1e-4)
 
 
+def test_encoder_l2_adds_the_encoder_output_mean_square_to_the_named_families_only(setup):
+  cfg, model, params, x = setup
+  rng = jax.random.key(3)
+  plain = ts.mae_losses(model, params, x, rng)
+  changed = cfg.copy_and_resolve_references()
+  changed.mae_encoder_l2_weight = 0.01
+  settings = ts.MaeSettings.from_config(changed)  # the config keys reach the step
+  assert settings.encoder_l2_weight == 0.01 and settings.encoder_l2_families == ("taxel",)
+  penalised = ts.mae_losses(model, params, x, rng, settings)
+  for sensor in plain:
+    spec = model.spec(sensor)
+    if spec.is_optical:
+      assert float(penalised[sensor]) == float(plain[sensor]), sensor
+      continue
+    # The same masks: the difference is the weighted mean square of the encoder's visible tokens.
+    keep, _ = ts.mae_masks(model, sensor, ts._sensor_rng(rng, model, sensor), x[sensor].shape[0])
+    seen = tokenizers.gather_tokens(tokenizers.patchify(spec, x[sensor]), keep)
+    tokens = model.encode_tokens(params, sensor, seen, keep)
+    term = float(jnp.mean(tokens * tokens))
+    assert term > 0.1, sensor
+    np.testing.assert_allclose(float(penalised[sensor]), float(plain[sensor]) + 0.01 * term, rtol=1e-5)
+  both = ts.mae_losses(model, params, x, rng, ts.MaeSettings(encoder_l2_weight=0.01,
+                                                             encoder_l2_families=("optical",)))
+  for sensor in plain:  # the families switch which sensors pay it
+    assert (float(both[sensor]) > float(plain[sensor])) == model.spec(sensor).is_optical, sensor
+
+
 def test_spectral_loss_is_blind_to_where_a_texture_sits_but_not_to_its_scale():
   rng = np.random.default_rng(0)
   pt, p = 2, 16

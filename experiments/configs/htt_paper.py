@@ -85,6 +85,11 @@ def get_config(arg=None):
   c.mae_summary_standardise = False
   # Not in the paper (1.0): the summary heads' loss's weight against the reconstruction's.
   c.mae_summary_weight = 1.0
+  # Not in the paper (0): weight of the mean square of the encoder's output tokens
+  # (`losses.token_l2`), added to the MAE loss of the sensors of the families named: keeps a
+  # pretrained encoder's output near a random init's scale (BUILD_NOTES, E31 and E32).
+  c.mae_encoder_l2_weight = 0.0
+  c.mae_encoder_l2_families = ("taxel",)
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says
   # (htt_jax/sensors.py: the paper's 0.75 for optical, 0.60 for taxel sensors). A family given a
   # ratio in (0, 1) here masks that fraction instead for MAE (0: the registry's).

@@ -196,14 +196,16 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   # Adam's bias correction divides by 1 - b**t, which is 0 for b = 1.
   _float(cfg, "optim.b1", 0.0, 1.0, high_open=True)
   _float(cfg, "optim.b2", 0.0, 1.0, high_open=True)
-  families = _get(cfg, "mae_norm_pix_families")
-  _require(all(f in ("optical", "taxel") for f in families) and len(set(families)) == len(families),
-           "mae_norm_pix_families", f"must name each of 'optical', 'taxel' at most once, got {families!r}")
+  for key in ("mae_norm_pix_families", "mae_encoder_l2_families"):
+    families = _get(cfg, key)
+    _require(all(f in ("optical", "taxel") for f in families) and len(set(families)) == len(families),
+             key, f"must name each of 'optical', 'taxel' at most once, got {families!r}")
   for family in ("optical", "taxel"):
     _float(cfg, f"mae_mask_ratio.{family}", 0.0, 1.0, high_open=True)
   _float(cfg, "mae_taxel_drop", 0.0, 1.0, high_open=True)
   _float(cfg, "mae_spectral_weight", 0.0)
   _float(cfg, "mae_summary_weight", 0.0)
+  _float(cfg, "mae_encoder_l2_weight", 0.0)
   _float(cfg, "align_weight_max", 0.0)
   _int(cfg, "align_hold_steps", 0)
   _int(cfg, "align_ramp_steps", 0)

@@ -56,6 +56,13 @@ def summary_loss(pred_BxS, parts, *, standardise: bool = False) -> jnp.ndarray:
   return total
 
 
+def token_l2(tokens_BxKxD):
+  """Mean over tokens and channels of the squared token values: a random-init encoder's output
+  sits near 3.5 per channel on the CPU default's taxel windows, a pretrained one's near 18 (E31)."""
+  x = tokens_BxKxD.astype(jnp.float32)
+  return jnp.mean(x * x)
+
+
 def align_loss(pred_BxMxD, target_BxMxD):
   """MSE between predicted and (stop-gradient) target trunk tokens at masked positions."""
   diff = pred_BxMxD.astype(jnp.float32) - target_BxMxD.astype(jnp.float32)

@@ -90,6 +90,11 @@ class MaeSettings:
   summary_standardise: the summary heads' loss per target value relative to that value's
     variance over the batch (`losses.summary_loss(standardise=True)`); False: the plain MSE.
   summary_weight: the summary heads' loss's weight against the reconstruction's (1).
+  encoder_l2_weight: weight of `losses.token_l2`, the mean square of the encoder's output
+    tokens, added to the MAE loss of each sensor whose family is in `encoder_l2_families`. It
+    keeps those encoders' outputs near a random init's scale, which the trunk's residual
+    stream needs to be a good start for finetuning (E31, E32). 0 (the paper): no penalty.
+  encoder_l2_families: the families it applies to.
   """
 
   norm_pix_families: tuple[str, ...] = ("optical", "taxel")
@@ -98,12 +103,15 @@ class MaeSettings:
   spectral_weight: float = 0.0
   summary_standardise: bool = False
   summary_weight: float = 1.0
+  encoder_l2_weight: float = 0.0
+  encoder_l2_families: tuple[str, ...] = ("taxel",)
 
   @classmethod
   def from_config(cls, config) -> "MaeSettings":
     return cls(tuple(config.mae_norm_pix_families), bool(config.mae_tube_masking),
                float(config.mae_taxel_drop), float(config.mae_spectral_weight),
-               bool(config.mae_summary_standardise), float(config.mae_summary_weight))
+               bool(config.mae_summary_standardise), float(config.mae_summary_weight),
+               float(config.mae_encoder_l2_weight), tuple(config.mae_encoder_l2_families))
 
   def norm_pix(self, spec) -> bool:
     return spec.family in self.norm_pix_families
@@ -124,7 +132,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
   when the model has summary heads, `summary_weight` times the MSE (or, with
   `summary_standardise`, the unexplained variance) of each sensor's head against each part of
   its `HTT.summary_targets`: the window's levels and, per `ModelConfig.summary_texture`, the
-  texture statistics of the whole window or of the patches the encoder saw."""
+  texture statistics of the whole window or of the patches the encoder saw; plus
+  `encoder_l2_weight` times the mean square of the encoder's output for the families named."""
   patches, ids, seen, visible = {}, {}, {}, {}
   for sensor, x in x_by_sensor.items():
     spec = model.spec(sensor)
@@ -147,6 +156,8 @@ def mae_losses(model: HTT, params, x_by_sensor, rng,
     if settings.spectral_weight and spec.is_optical:
       out[sensor] += settings.spectral_weight * losses.spectral_loss(
           pred, target, spec.patch_time, spec.patch_size)
+    if settings.encoder_l2_weight and spec.family in settings.encoder_l2_families:
+      out[sensor] += settings.encoder_l2_weight * losses.token_l2(visible[sensor])
     if model.config.summary_heads:  # the whole window's summaries, linearly from the pooled tokens
       parts = model.summary_targets(sensor, patches[sensor], keep, seen[sensor])
       out[sensor] += settings.summary_weight * losses.summary_loss(
@@ -216,6 +227,7 @@ def make_train_step(model: HTT, tx: optax.GradientTransformation, config) -> Cal
 
   config: the run's ConfigDict (total_steps, optim, mae_norm_pix_families, mae_tube_masking,
   mae_taxel_drop, mae_spectral_weight, mae_summary_standardise, mae_summary_weight,
+  mae_encoder_l2_weight, mae_encoder_l2_families,
   align_weight_max, align_hold_steps, align_ramp_steps, align_target_from_full_pass,
   skip_align_when_off).
 
