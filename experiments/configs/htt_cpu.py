@@ -2,8 +2,9 @@
 
 Same sensors, pairs, D = 192 with 3 heads, mask ratios and optimiser as htt_paper.py; smaller
 images (96 px: 2 x 36 tubelets of 16 x 16 patches = 72 optical tokens) and shallower stacks so a
-step of 64 paired samples takes about a second; the image size, MAE target, learning rate and
-alignment schedule depart from the paper where issue 18 measured it pays (below). See
+step of 64 paired samples takes about a second; the image size, MAE target, learning rate,
+alignment schedule and a penalty on the taxel encoders' output depart from the paper where issue
+18 measured it pays (below). See
 BUILD_NOTES.md.
 """
 
@@ -49,6 +50,13 @@ def get_config(arg=None):
   # - alignment only in a short last phase: late alignment read out as MAE alone did (E10), and
   #   a step with alpha > 0 costs 2.6 steps at alpha = 0, so the run stays short (~10 min at 64 px).
   c.mae_norm_pix_families = ()
+  # - the taxel encoders' output kept small (E32, 3 pretraining x 3 finetuning seeds): 0.01 x the
+  #   mean square of their tokens added to the taxel MAE losses. Without it their outputs grow to
+  #   2.3x a random init's norm and finetuned force starts slower than from random weights (E31);
+  #   with it they end at 0.7x, and finetuned 3-D MAE at lr 1e-3 is Xela 0.516 N, TAC-02 0.597
+  #   (without: 0.633 / 0.808; Scratch 0.625 / 0.698). Its price: TAC-02's linear top-1 (18.7 %
+  #   against 22.5); 0.003 keeps the norm at random's and TAC-02 force no better than Scratch.
+  c.mae_encoder_l2_weight = 0.01
   c.optim.peak_lr = 1e-3
   c.total_steps = 1500
   c.optim.warmup_steps = 50
