@@ -34,7 +34,11 @@ def test_values_and_gradients_equal_jax_dot_product_attention(shape):
                              rtol=1e-5, atol=1e-5)
   (value, grads), (ref_value, ref_grads) = (_value_and_grads(f, q, k, v, w) for f in
                                             (blocks.attention, jax.nn.dot_product_attention))
-  np.testing.assert_allclose(value, ref_value, rtol=1e-5)
+  # The value sums outputs x cotangent with cancellation (|value| << the sum of |terms|), so its
+  # float32 rounding depends on the machine's summation order: allowed about one ulp of the summed
+  # magnitudes.
+  terms = jnp.abs(jax.nn.dot_product_attention(q, k, v) * w).sum()
+  np.testing.assert_allclose(value, ref_value, rtol=1e-5, atol=1e-7 * float(terms))
   for name, g, ref in zip("qkv", grads, ref_grads):
     assert g.shape == ref.shape and g.dtype == ref.dtype, name
     np.testing.assert_allclose(g, ref, rtol=1e-4, atol=1e-5 * float(jnp.abs(ref).max()),
