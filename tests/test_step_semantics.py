@@ -182,10 +182,10 @@ def test_encoder_l2_adds_the_encoder_output_mean_square_to_the_named_families_on
     term = float(jnp.mean(tokens * tokens))
     assert term > 0.1, sensor
     np.testing.assert_allclose(float(penalised[sensor]), float(plain[sensor]) + 0.01 * term, rtol=1e-5)
-  both = ts.mae_losses(model, params, x, rng, ts.MaeSettings(encoder_l2_weight=0.01,
-                                                             encoder_l2_families=("optical",)))
+  optical = ts.mae_losses(model, params, x, rng, ts.MaeSettings(encoder_l2_weight=0.01,
+                                                                encoder_l2_families=("optical",)))
   for sensor in plain:  # the families switch which sensors pay it
-    assert (float(both[sensor]) > float(plain[sensor])) == model.spec(sensor).is_optical, sensor
+    assert (float(optical[sensor]) > float(plain[sensor])) == model.spec(sensor).is_optical, sensor
 
 
 def test_spectral_loss_is_blind_to_where_a_texture_sits_but_not_to_its_scale():
