@@ -54,8 +54,9 @@ def get_config(arg=None):
   #   mean square of their tokens added to the taxel MAE losses. Without it their outputs grow to
   #   2.3x a random init's norm and finetuned force starts slower than from random weights (E31);
   #   with it they end at 0.7x, and finetuned 3-D MAE at lr 1e-3 is Xela 0.516 N, TAC-02 0.597
-  #   (without: 0.633 / 0.808; Scratch 0.625 / 0.698); linear read-outs level against a same-machine
-  #   control (one seed). 0.003 keeps the norm at random's and TAC-02 force no better than Scratch.
+  #   (without: 0.633 / 0.808; Scratch 0.625 / 0.698). Linear read-outs level but TAC-02's
+  #   classification, likely a few points lower (same-machine controls split: -6.4 and +1.2).
+  #   0.003 keeps the norm at random's and TAC-02 force no better than Scratch.
   c.mae_encoder_l2_weight = 0.01
   c.optim.peak_lr = 1e-3
   c.total_steps = 1500
