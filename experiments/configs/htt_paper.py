@@ -87,7 +87,7 @@ def get_config(arg=None):
   c.mae_summary_weight = 1.0
   # Not in the paper (0): weight of the mean square of the encoder's output tokens
   # (`losses.token_l2`), added to the MAE loss of the sensors of the families named: keeps a
-  # pretrained encoder's output near a random init's scale (BUILD_NOTES, E31 and E32).
+  # pretrained encoder's output small, at or below a random init's scale (BUILD_NOTES, E31, E32).
   c.mae_encoder_l2_weight = 0.0
   c.mae_encoder_l2_families = ("taxel",)
   # §3 / appendix "Masking": each sensor masks the fraction of its tokens its registry entry says

@@ -92,8 +92,9 @@ class MaeSettings:
   summary_weight: the summary heads' loss's weight against the reconstruction's (1).
   encoder_l2_weight: weight of `losses.token_l2`, the mean square of the encoder's output
     tokens, added to the MAE loss of each sensor whose family is in `encoder_l2_families`. It
-    keeps those encoders' outputs near a random init's scale, which the trunk's residual
-    stream needs to be a good start for finetuning (E31, E32). 0 (the paper): no penalty.
+    keeps those encoders' outputs small (the CPU default's 0.01 ends the taxel ones at 0.7x a
+    random init's norm), which makes them a better start for finetuned force (E31, E32). 0
+    (the paper): no penalty.
   encoder_l2_families: the families it applies to.
   """
 
