@@ -96,6 +96,9 @@ IMPOSSIBLE = {
     "optim.weight_decay": [-0.05],
     "optim.b1": [1.0, 1.5, -0.1],  # Adam divides by 1 - b1**t
     "optim.b2": [1.0, 2.0],
+    "optim.restart_step": [-1, 200, 300],  # the tiny config's 200 steps: a restart must be inside
+    "optim.restart_peak_lr": [-1e-4, math.nan],
+    "optim.restart_warmup_steps": [-1],
     "data.worker_count": [-1],
     "data.prefetch": [-1],
     "data.stream_cache_mib": [-1, 1.5],
@@ -139,6 +142,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
   del saved["mae_summary_standardise"], saved["mae_summary_weight"]
   del saved["mae_encoder_l2_weight"], saved["mae_encoder_l2_families"]
+  del saved["optim"]["restart_step"], saved["optim"]["restart_peak_lr"], saved["optim"]["restart_warmup_steps"]
   del saved["model"]["summary_texture"], saved["model"]["summary_image_power"]
   del saved["model"]["summary_load_shape"], saved["model"]["taxel_tokens"], saved["model"]["taxel_time_tokens"]
   del saved["model"]["optical_patch_size"], saved["model"]["encoder_out_norm"]
@@ -153,6 +157,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False
   assert cfg.model.summary_load_shape is False and cfg.model.taxel_tokens == "time" and cfg.model.taxel_time_tokens == 1
   assert cfg.model.optical_patch_size == 0 and cfg.model.encoder_out_norm is False
+  assert cfg.optim.restart_step == 0 and cfg.optim.restart_peak_lr == 0.0
   assert cfg.model.dim == htt_tiny.get_config().model.dim  # the saved values win
 
 

@@ -63,6 +63,13 @@ def get_config(arg=None):
   c.optim.weight_decay = 0.05  # not in the paper: MAE's AdamW weight decay (DESIGN §5)
   c.optim.b1 = 0.9  # not in the paper: MAE's Adam betas (DESIGN §5)
   c.optim.b2 = 0.95  # not in the paper: MAE's Adam betas (DESIGN §5)
+  # Not in the paper (0: one warm-up and cosine for the whole run): from step `restart_step` on,
+  # a second warm-up (from the first schedule's value there to `restart_peak_lr` over
+  # `restart_warmup_steps`) and cosine down to end_lr at total_steps, e.g. for a late alignment
+  # phase that would otherwise train at the first cosine's tail (BUILD_NOTES, E33).
+  c.optim.restart_step = 0
+  c.optim.restart_peak_lr = 0.0
+  c.optim.restart_warmup_steps = 0
 
   # Eq. (1): "norm(.)" -- each masked patch's target standardised by its own mean and variance
   # (MAE's norm-pix loss), for every sensor. A family left out reconstructs its patches as

@@ -196,6 +196,14 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   # Adam's bias correction divides by 1 - b**t, which is 0 for b = 1.
   _float(cfg, "optim.b1", 0.0, 1.0, high_open=True)
   _float(cfg, "optim.b2", 0.0, 1.0, high_open=True)
+  restart = _int(cfg, "optim.restart_step", 0)
+  restart_lr = _float(cfg, "optim.restart_peak_lr", 0.0)
+  _int(cfg, "optim.restart_warmup_steps", 0)
+  if restart:  # 0: no restart
+    total = _get(cfg, "total_steps")
+    _require(restart < total, "optim.restart_step",
+             f"must be below total_steps ({total}) or 0 (no restart), got {restart}")
+    _require(restart_lr > 0, "optim.restart_peak_lr", "must be > 0 when optim.restart_step is set")
   for key in ("mae_norm_pix_families", "mae_encoder_l2_families"):
     families = _get(cfg, key)
     _require(all(f in ("optical", "taxel") for f in families) and len(set(families)) == len(families),

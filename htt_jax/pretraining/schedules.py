@@ -7,11 +7,25 @@ import optax
 
 
 def learning_rate(optim_cfg, total_steps: int) -> optax.Schedule:
-  """Linear warm-up from init_lr to peak_lr, cosine back to end_lr at total_steps (paper A.1)."""
+  """Linear warm-up from init_lr to peak_lr, cosine back to end_lr at total_steps (paper A.1).
+
+  With `optim_cfg.restart_step` k > 0 the schedule restarts at step k: a linear warm-up from the
+  first schedule's value at k to `restart_peak_lr` over `restart_warmup_steps`, then a cosine
+  down to end_lr at total_steps (steps before k are unchanged)."""
   warmup = min(optim_cfg.warmup_steps, max(total_steps - 1, 0))
-  return optax.warmup_cosine_decay_schedule(
+  first = optax.warmup_cosine_decay_schedule(
       init_value=optim_cfg.init_lr, peak_value=optim_cfg.peak_lr, warmup_steps=warmup,
       decay_steps=max(total_steps, warmup + 1), end_value=optim_cfg.end_lr)
+  k = int(optim_cfg.get("restart_step", 0))  # adaptation's optimiser configs have no restart
+  if not k:
+    return first
+  second_steps = total_steps - k
+  second_warmup = min(int(optim_cfg.restart_warmup_steps), max(second_steps - 1, 0))
+  second = optax.warmup_cosine_decay_schedule(
+      init_value=float(first(k)), peak_value=optim_cfg.restart_peak_lr,
+      warmup_steps=second_warmup, decay_steps=max(second_steps, second_warmup + 1),
+      end_value=optim_cfg.end_lr)
+  return optax.join_schedules([first, second], boundaries=[k])
 
 
 def align_weight(step, *, weight_max: float, hold_steps: int, ramp_steps: int):

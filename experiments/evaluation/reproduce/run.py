@@ -99,13 +99,15 @@ def _for_task(entries, task: str | None, optical: bool):
 
 # CPU budget (2 idle cores, 90 minutes; the last run's phases are in BUILD_NOTES, "Downstream"):
 # pretraining is htt_cpu's own run (the README's main job): 1,300 MAE-only steps, then alignment
-# ramped in over the last 200 (E10: alignment from step 50 read out as late alignment did, at
-# 2.6x the step's cost). MAE and HTT share those 1,300 alpha = 0 steps (`shared_prefix`), which
-# run once; each then continues for its last 200 steps, so both pretrain for about the cost of
+# ramped in over the last 200 with the learning rate restarted to 3e-4 (E10: alignment from step
+# 50 read out as late alignment did, at 2.6x the step's cost; E33: the restart). MAE and HTT
+# share those 1,300 alpha = 0 steps (`shared_prefix`), which run once; each then continues for
+# its last 200 steps under the same learning rate, so both pretrain for about the cost of
 # one job (session 14, at 64 px and with alignment from step 50 for HTT, spent 28 of its 56
 # minutes pretraining two separate runs). Finetuning is the other expensive part: an optical step
-# of 16 windows costs ~6x a taxel one (72 tokens each at 96 px). So force and slip are finetuned for 2 seeds x 80 steps
-# x 16 windows on optical sensors and 2 x 200 x 16 on taxel ones, and classification, where
+# of 16 windows costs ~6x a taxel one (72 tokens each at 96 px). So force and slip are finetuned
+# for 3 seeds x 80 steps x 16 windows on optical sensors and 3 x 200 x 16 on taxel ones (issue
+# 18 asks for 3 seeds; 2 until session 26), and classification, where
 # steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
 # for 240 and 600. So few steps cannot train an MLP head from zero, so the CPU scale finetunes
 # LP-FT style: the head is the seed's linear probe (on the backbone's features, random ones for
@@ -121,7 +123,7 @@ def _for_task(entries, task: str | None, optical: bool):
 SCALES = {
     "cpu": Scale(
         name="cpu", pretrain_config="experiments/configs/htt_cpu.py",
-        shared_prefix=True, finetune_seeds=2, linear_seeds=3,
+        shared_prefix=True, finetune_seeds=3, linear_seeds=3,
         finetune=ProbeConfig(mode="finetune", steps=200, batch_size=16, lr=3e-4, warmup_steps=20,
                              weight_decay=0.05, clip_norm=1.0, head="lp", augment="dihedral"),
         finetune_optical=ProbeConfig(mode="finetune", steps=80, batch_size=16, lr=1e-4,
