@@ -64,9 +64,10 @@ def get_config(arg=None):
   c.align_hold_steps = 1300  # MAE alone, then alpha ramps to 0.1 and holds for the last 100 steps
   c.align_ramp_steps = 100
   # - the alignment phase gets its own warm-up and cosine (E33): at the first cosine's tail
-  #   (lr 5e-5 -> 3e-6) its 200 steps carried 0.025 % of the run's alpha-weighted learning rate
-  #   and HTT read out as MAE to 0.1 point; restarted to 3e-4 over the ramp, the alignment loss
-  #   of its last 50 steps is 0.09 instead of 0.20, the MAE losses level.
+  #   (lr 5e-5 -> 3e-6) its 200 steps carried 0.025 % of the run's alpha-weighted learning
+  #   rate; restarted to 3e-4 over the ramp, the alignment loss of its last 50 steps is 0.09
+  #   instead of 0.20 and the MAE losses level. HTT still finetunes as MAE does (3 seeds, every
+  #   cell inside the seed spread, at alpha 0.1 and 1): the alignment moves the trunk by < 1 %.
   c.optim.restart_step = c.align_hold_steps
   c.optim.restart_peak_lr = 3e-4
   c.optim.restart_warmup_steps = c.align_ramp_steps
