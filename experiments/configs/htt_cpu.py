@@ -68,7 +68,7 @@ def get_config(arg=None):
   #   rate; restarted to 3e-4 over the ramp, the alignment loss of its last 50 steps is 0.09
   #   instead of 0.20 and the MAE losses level. HTT still finetunes as MAE does (3 seeds, every
   #   cell inside the seed spread, at alpha 0.1 and 1): the alignment moves the trunk by < 1 %.
-  c.optim.restart_step = c.align_hold_steps
+  c.optim.restart_step = c.align_hold_steps  # a value, not a reference: override both together
   c.optim.restart_peak_lr = 3e-4
   c.optim.restart_warmup_steps = c.align_ramp_steps
   c.data.preset = "small"

@@ -6,25 +6,26 @@ import jax.numpy as jnp
 import optax
 
 
+def _warmup_cosine(init: float, peak: float, warmup: int, steps: int, end: float) -> optax.Schedule:
+  """optax's warm-up and cosine over `steps`, the warm-up clipped to leave a decay step."""
+  warmup = min(warmup, max(steps - 1, 0))
+  return optax.warmup_cosine_decay_schedule(init_value=init, peak_value=peak, warmup_steps=warmup,
+                                            decay_steps=max(steps, warmup + 1), end_value=end)
+
+
 def learning_rate(optim_cfg, total_steps: int) -> optax.Schedule:
   """Linear warm-up from init_lr to peak_lr, cosine back to end_lr at total_steps (paper A.1).
 
   With `optim_cfg.restart_step` k > 0 the schedule restarts at step k: a linear warm-up from the
   first schedule's value at k to `restart_peak_lr` over `restart_warmup_steps`, then a cosine
   down to end_lr at total_steps (steps before k are unchanged)."""
-  warmup = min(optim_cfg.warmup_steps, max(total_steps - 1, 0))
-  first = optax.warmup_cosine_decay_schedule(
-      init_value=optim_cfg.init_lr, peak_value=optim_cfg.peak_lr, warmup_steps=warmup,
-      decay_steps=max(total_steps, warmup + 1), end_value=optim_cfg.end_lr)
+  first = _warmup_cosine(optim_cfg.init_lr, optim_cfg.peak_lr, optim_cfg.warmup_steps,
+                         total_steps, optim_cfg.end_lr)
   k = int(optim_cfg.get("restart_step", 0))  # adaptation's optimiser configs have no restart
   if not k:
     return first
-  second_steps = total_steps - k
-  second_warmup = min(int(optim_cfg.restart_warmup_steps), max(second_steps - 1, 0))
-  second = optax.warmup_cosine_decay_schedule(
-      init_value=float(first(k)), peak_value=optim_cfg.restart_peak_lr,
-      warmup_steps=second_warmup, decay_steps=max(second_steps, second_warmup + 1),
-      end_value=optim_cfg.end_lr)
+  second = _warmup_cosine(float(first(k)), optim_cfg.restart_peak_lr,
+                          int(optim_cfg.restart_warmup_steps), total_steps - k, optim_cfg.end_lr)
   return optax.join_schedules([first, second], boundaries=[k])
 
 
