@@ -59,8 +59,9 @@ def taxel_dihedral(x: np.ndarray, grid: int, norm_stats, rng: np.random.Generato
 
 class PairedDihedral:
   """`pipeline.Augment` for pretraining: each paired sample under one random symmetry, the same
-  for both sensors, so a pair's contact turns as one. Every sensor must be optical (square
-  input) or a square taxel grid (`TAXEL_GRIDS`).
+  for both sensors, so a pair's contact turns as one. Every sensor of `specs` must be optical
+  (square input) or a square taxel grid (`TAXEL_GRIDS`); a sample's other sensors pass as
+  they are.
 
   norm_stats: {sensor: (mean, std)} the taxel windows are normalised with (the store's).
   """
@@ -75,6 +76,9 @@ class PairedDihedral:
 
   def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
     k = int(rng.integers(8))
-    return {s: (np.ascontiguousarray(turn(w, k)) if self.specs[s].is_optical
-                else turn_taxels(w, k, TAXEL_GRIDS[s], self.norm_stats[s]))
-            for s, w in sample.items()}
+    return {s: self._turn(s, w, k) if s in self.specs else w for s, w in sample.items()}
+
+  def _turn(self, sensor: str, w: np.ndarray, k: int) -> np.ndarray:
+    if self.specs[sensor].is_optical:
+      return np.ascontiguousarray(turn(w, k))
+    return turn_taxels(w, k, TAXEL_GRIDS[sensor], self.norm_stats[sensor])

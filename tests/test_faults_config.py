@@ -103,6 +103,7 @@ IMPOSSIBLE = {
     "data.prefetch": [-1],
     "data.stream_cache_mib": [-1, 1.5],
     "data.augment": ["mixup", ""],
+    "data.augment_sensors": [["nope"], ["xela", "xela"]],
     "mae_spectral_weight": [-1.0, math.nan],
     "mae_summary_weight": [-0.5, math.inf],
     "mae_encoder_l2_weight": [-1e-3, math.nan],
@@ -140,6 +141,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   saved = json.loads(json.dumps(htt_tiny.get_config().to_dict()))
   del saved["mae_tube_masking"], saved["mae_norm_pix_families"], saved["mae_mask_ratio"]
   del saved["mae_taxel_drop"], saved["mae_spectral_weight"], saved["data"]["augment"]
+  del saved["data"]["augment_sensors"]
   del saved["mae_summary_standardise"], saved["mae_summary_weight"]
   del saved["mae_encoder_l2_weight"], saved["mae_encoder_l2_families"]
   del saved["optim"]["restart_step"], saved["optim"]["restart_peak_lr"], saved["optim"]["restart_warmup_steps"]
@@ -152,6 +154,7 @@ def test_a_workdir_config_older_than_a_switch_reads_with_the_paper_value(tmp_pat
   assert cfg.mae_tube_masking is False and tuple(cfg.mae_norm_pix_families) == ("optical", "taxel")
   assert cfg.mae_mask_ratio.to_dict() == {"optical": 0.0, "taxel": 0.0} and cfg.mae_taxel_drop == 0.0
   assert cfg.mae_spectral_weight == 0.0 and cfg.data.augment == "none" and cfg.mae_summary_standardise is False
+  assert tuple(cfg.data.augment_sensors) == ()
   assert cfg.mae_summary_weight == 1.0 and cfg.mae_encoder_l2_weight == 0.0
   assert tuple(cfg.mae_encoder_l2_families) == ("taxel",)
   assert cfg.model.summary_texture == "none" and cfg.model.summary_image_power is False

@@ -185,6 +185,23 @@ def test_paired_dihedral_turns_both_sensors_of_a_sample_by_the_same_symmetry(roo
                            {"strip": ds.norm_stats["xela"]})
 
 
+def test_paired_dihedral_turns_only_the_sensors_it_is_given(root):
+  from experiments.configs import htt_tiny
+  from experiments.training import trainer
+  ds = hpt_store.open_dataset(root)
+  cfg = htt_tiny.get_config()
+  cfg.pairs = [list(p) for p in F.PAIRS]
+  cfg.data.augment = "dihedral"
+  every = next(iter(_pretrain(root, seed=3, augment=trainer.pretrain_augment(cfg, ds))))
+  cfg.data.augment_sensors = tuple(F.PAIRS[0])  # the first pair turns, the second stays as stored
+  some = next(iter(_pretrain(root, seed=3, augment=trainer.pretrain_augment(cfg, ds))))
+  plain = next(iter(_pretrain(root, seed=3)))
+  first, second = PAIR_NAMES
+  assert _equal({second: some[second]}, {second: plain[second]})
+  assert _equal({first: some[first]}, {first: every[first]})  # the same draws as when all turn
+  assert not _equal({first: some[first]}, {first: plain[first]})
+
+
 def test_task_dataset_one_pass_covers_every_window_once_with_labels(root):
   ds = hpt_store.open_dataset(root)
   for split, fold, sensor in [("force", None, "gsmini"), ("classification", "test", "xela"),

@@ -117,6 +117,10 @@ def get_config(arg=None):
   # (`data_pipelines.augment.PairedDihedral`: optical images turned, taxel grids turned with each
   # taxel's (x, y) vector).
   c.data.augment = "none"
+  # Not in the paper (()): with data.augment = "dihedral", the sensors it turns; () turns every
+  # sensor. A paired sample's listed sensors turn by the same symmetry, the others stay as
+  # stored, so listing whole pairs keeps each pair's contact consistent.
+  c.data.augment_sensors = ()
   # Grain threads reading in each process: one reads ~30 CPU-default batches/s here, ~20x what the
   # step takes, and a second on the same 2 cores added ~10 ms of CPU per batch (contention).
   c.data.read_threads = 1

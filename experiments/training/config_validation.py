@@ -224,6 +224,9 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "data.worker_count", 0)
   _require(_get(cfg, "data.augment") in ("none", "dihedral"), "data.augment",
            f"must be 'none' or 'dihedral', got {_get(cfg, 'data.augment')!r}")
+  turned, used = tuple(_get(cfg, "data.augment_sensors")), {s for pair in pairs for s in pair}
+  _require(len(set(turned)) == len(turned) and set(turned) <= used, "data.augment_sensors",
+           f"must name pretrained sensors {sorted(used)} at most once each, got {turned!r}")
   _int(cfg, "data.read_threads", 1)
   _int(cfg, "data.prefetch", 0)
   _int(cfg, "data.stream_cache_mib", 0)

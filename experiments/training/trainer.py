@@ -77,11 +77,12 @@ def open_store(cfg, root: Path):
 
 
 def pretrain_augment(cfg, dataset):
-  """The pipeline's per-sample augmentation that `config.data.augment` names (None: "none")."""
+  """The pipeline's per-sample augmentation that `config.data.augment` names (None: "none"),
+  turning the sensors of `config.data.augment_sensors` (empty: every pretrained sensor)."""
   if cfg.data.augment == "none":
     return None
   from data_pipelines import augment
-  used = sorted({s for pair in cfg.pairs for s in pair})
+  used = sorted(cfg.data.augment_sensors or {s for pair in cfg.pairs for s in pair})
   return augment.PairedDihedral({s: dataset.sensor_specs[s] for s in used},
                                 {s: dataset.norm_stats[s] for s in used})
 
