@@ -103,7 +103,7 @@ IMPOSSIBLE = {
     "data.prefetch": [-1],
     "data.stream_cache_mib": [-1, 1.5],
     "data.augment": ["mixup", ""],
-    "data.augment_sensors": [["nope"], ["xela", "xela"]],
+    "data.augment_sensors": [["nope"], ["xela", "xela"], ["xela"]],  # the tiny config: augment "none"
     "mae_spectral_weight": [-1.0, math.nan],
     "mae_summary_weight": [-0.5, math.inf],
     "mae_encoder_l2_weight": [-1e-3, math.nan],

@@ -227,6 +227,9 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   turned, used = tuple(_get(cfg, "data.augment_sensors")), {s for pair in pairs for s in pair}
   _require(len(set(turned)) == len(turned) and set(turned) <= used, "data.augment_sensors",
            f"must name pretrained sensors {sorted(used)} at most once each, got {turned!r}")
+  _require(not turned or _get(cfg, "data.augment") == "dihedral", "data.augment_sensors",
+           f"names the sensors data.augment = 'dihedral' turns, but data.augment is "
+           f"{_get(cfg, 'data.augment')!r}")
   _int(cfg, "data.read_threads", 1)
   _int(cfg, "data.prefetch", 0)
   _int(cfg, "data.stream_cache_mib", 0)
