@@ -224,9 +224,9 @@ def validate(cfg, *, num_devices: int = 1, process_count: int = 1) -> None:
   _int(cfg, "data.worker_count", 0)
   _require(_get(cfg, "data.augment") in ("none", "dihedral"), "data.augment",
            f"must be 'none' or 'dihedral', got {_get(cfg, 'data.augment')!r}")
-  turned, used = tuple(_get(cfg, "data.augment_sensors")), {s for pair in pairs for s in pair}
-  _require(len(set(turned)) == len(turned) and set(turned) <= used, "data.augment_sensors",
-           f"must name pretrained sensors {sorted(used)} at most once each, got {turned!r}")
+  turned = tuple(_get(cfg, "data.augment_sensors"))
+  _require(len(set(turned)) == len(turned) and set(turned) <= set(seen), "data.augment_sensors",
+           f"must name pretrained sensors {sorted(seen)} at most once each, got {turned!r}")
   _require(not turned or _get(cfg, "data.augment") == "dihedral", "data.augment_sensors",
            f"names the sensors data.augment = 'dihedral' turns, but data.augment is "
            f"{_get(cfg, 'data.augment')!r}")
