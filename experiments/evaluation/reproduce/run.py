@@ -109,7 +109,8 @@ def _for_task(entries, task: str | None, optical: bool):
 # for 3 seeds x 80 steps x 16 windows on optical sensors and 3 x 200 x 16 on taxel ones (issue
 # 18 asks for 3 seeds; 2 until session 26), and classification, where
 # steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
-# for 240 and 600. So few steps cannot train an MLP head from zero, so the CPU scale finetunes
+# for 480 and 1,200 (E40, 3 seeds, against 240 and 600 until session 27: the pretrained backbone's
+# top-1 +1.7 Xela, +0.1 TAC-02, +10.5 9DTact, +4.3 GSMini points; taxel 2,400 steps no better). So few steps cannot train an MLP head from zero, so the CPU scale finetunes
 # LP-FT style: the head is the seed's linear probe (on the backbone's features, random ones for
 # Scratch), then E_i + T + head train jointly. The linear probes on cached features are cheap
 # and get 3 seeds. The unseen sensor is finetuned on classification only (linear probes on all
@@ -130,7 +131,7 @@ SCALES = {
                                      warmup_steps=8, weight_decay=0.05, clip_norm=1.0, head="lp",
                                      augment="dihedral"),
         unseen_finetune_tasks=("classification",),
-        task_steps=(("classification", 600, 240),),
+        task_steps=(("classification", 1200, 480),),
         task_lr=(("force", 1e-3, 1e-3),),
         adapt=AdaptConfig(steps=300, batch_size=32, lr=5e-4, warmup_steps=30),
         unseen_episodes_per_object=None),
