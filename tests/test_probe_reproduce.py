@@ -238,6 +238,11 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
   def settings_of(row):  # a row's config as ProbeConfig fields (JSON made the tuples lists)
     return {k: tuple(v) if isinstance(v, list) else v for k, v in row["cfg"].items()}
 
+  def then(cfg, optical):  # the rows ran at the classification budget before E40 doubled it
+    steps, warmup = (240, 24) if optical else (600, 60)
+    assert (cfg.steps, cfg.warmup_steps) == (2 * steps, 2 * warmup)
+    return dataclasses.replace(cfg, steps=steps, warmup_steps=warmup)
+
   rows = recorded("e28_finetune_knobs.jsonl")
   assert len(rows) == 10  # GSMini 7, 9DTact 3
   for row in rows:
@@ -246,10 +251,10 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
                           augment=changes.get("augment"))
     # The rows predate the selection grids (session 22); they ran without them.
     assert cfg.augment_grid == cfg.lr_grid == ()
-    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment_grid", "lr_grid")}
+    settings = {k: v for k, v in dataclasses.asdict(then(cfg, True)).items() if k not in ("augment_grid", "lr_grid")}
     assert settings == settings_of(row), row
   taxel = protocol_config("cpu", "finetune", "classification", False)
-  assert (taxel.steps, taxel.lr) == (600, 3e-4)  # the taxel budget, not the optical one
+  assert (taxel.steps, taxel.lr) == (1200, 3e-4)  # the taxel budget, not the optical one
   # E30 (session 22): `--protocol cpu --augment_grid none,dihedral --lr_grid A,B`.
   rows = recorded("e30_finetune_selection.jsonl")
   assert len(rows) == 8
@@ -257,6 +262,6 @@ def test_probe_protocol_is_the_reproduce_scale_s_with_the_given_flags_in_place()
     optical = row["sensor"] in ("gsmini", "dtact9")
     cfg = protocol_config("cpu", "finetune", "classification", optical, augment_grid=("none", "dihedral"),
                           lr_grid=(1e-4, 3e-4) if optical else (3e-4, 1e-3))
-    assert dataclasses.asdict(cfg) == settings_of(row), row
+    assert dataclasses.asdict(then(cfg, optical)) == settings_of(row), row
     best = max(row["selection"]["candidates"], key=lambda c: c["val"])  # the first of ties, as argmax
     assert row["selection"]["chosen"] == {"augment": best["augment"], "lr": best["lr"]}
