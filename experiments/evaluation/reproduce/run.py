@@ -110,7 +110,7 @@ def _for_task(entries, task: str | None, optical: bool):
 # 18 asks for 3 seeds; 2 until session 26), and classification, where
 # steps paid most (issue 18: 1,000 augmented steps gave Scratch 1.6-2.7x the 80-200-step top-1),
 # for 480 and 1,200 (E40, 3 seeds, against 240 and 600 until session 27: the pretrained backbone's
-# top-1 +1.7 Xela, +0.1 TAC-02, +10.5 9DTact, +4.3 GSMini points; taxel 2,400 steps no better).
+# top-1 +1.6 Xela, +0.1 TAC-02, +10.5 9DTact, +4.3 GSMini points; taxel 2,400 steps no better).
 # So few steps cannot train an MLP head from zero, so the CPU scale finetunes LP-FT style: the
 # head is the seed's linear probe (on the backbone's features, random ones for Scratch), then
 # E_i + T + head train jointly. The linear probes on cached features are cheap
