@@ -3,8 +3,8 @@
 Same sensors, pairs, D = 192 with 3 heads, mask ratios and optimiser as htt_paper.py; smaller
 images (96 px: 2 x 36 tubelets of 16 x 16 patches = 72 optical tokens) and shallower stacks so a
 step of 64 paired samples takes about a second; the image size, MAE target, learning rate,
-alignment schedule and a penalty on the encoders' output depart from the paper where issue 18
-measured it pays (below). See
+alignment schedule and a penalty on the taxel encoders' output depart from the paper where issue
+18 measured it pays (below). See
 BUILD_NOTES.md.
 """
 
@@ -57,14 +57,7 @@ def get_config(arg=None):
   #   (without: 0.633 / 0.808; Scratch 0.625 / 0.698). Linear read-outs level but TAC-02's
   #   classification, likely a few points lower (same-machine controls split: -6.4 and +1.2).
   #   0.003 keeps the norm at random's and TAC-02 force no better than Scratch.
-  # - ... and the optical encoders' too (E42, 3 pretraining seeds, finetuned classification at
-  #   the cpu protocol against the same seeds without it): without it their tokens grow to 3.4x
-  #   (9DTact) and 6.2x (GSMini) a random init's norm and 480 finetuning steps leave the training
-  #   fold underfitted (train loss 1.10-1.17 / 0.61-0.70); with it 0.88-0.95 / 0.36-0.37, and
-  #   test top-1 9DTact 34.3 +- 4.2 against 31.0 +- 3.5, GSMini 43.5 +- 1.4 against 37.2 +- 4.8
-  #   (paired by seed: +5.7 / 0.0 / +4.3 and +3.5 / +4.6 / +10.8 points).
   c.mae_encoder_l2_weight = 0.01
-  c.mae_encoder_l2_families = ("taxel", "optical")
   c.optim.peak_lr = 1e-3
   c.total_steps = 1500
   c.optim.warmup_steps = 50
