@@ -24,6 +24,8 @@ import sys
 
 import numpy as np
 
+from experiments.evaluation.probe.metrics import HEADLINE  # numpy only: the CLI stays light
+
 WINDOWS = 1024
 
 
@@ -72,7 +74,6 @@ def run(backbone_dir: str, data_dir: str, sensors, scale: float | None = None, l
   import dataclasses
 
   from experiments.evaluation.probe.data import load_task
-  from experiments.evaluation.probe.metrics import HEADLINE
   from experiments.evaluation.probe.run import backbone_method, probe, protocol_config, scratch_model, scratch_params
   from htt_jax.backbone import load_backbone
 
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
   p.add_argument("--backbone", required=True, help="exported backbone directory")
   p.add_argument("--data", required=True, help="HPT store directory")
   p.add_argument("--sensors", default="xela,tac02", help="comma-separated sensors")
-  p.add_argument("--task", default="force", choices=("classification", "force", "slip"),
+  p.add_argument("--task", default="force", choices=tuple(HEADLINE),
                  help="the task whose windows and finetuning are used")
   p.add_argument("--scale", type=float, default=None, help="also finetune the task with the encoder output x this")
   p.add_argument("--lr", type=float, default=None, help="finetuning lr (default: --protocol cpu's)")
