@@ -78,6 +78,7 @@ def run(backbone_dir: str, data_dir: str, sensors, scale: float | None = None, l
   from htt_jax.backbone import load_backbone
 
   bb = load_backbone(backbone_dir)
+  metric = HEADLINE[task][0]
   out = {"backbone": str(backbone_dir), "data": str(data_dir), "task": task, "sensors": {}}
   for sensor in sensors:
     data = load_task(data_dir, task, sensor, image_size=bb.model.config.image_size,
@@ -91,7 +92,6 @@ def run(backbone_dir: str, data_dir: str, sensors, scale: float | None = None, l
       method = dataclasses.replace(backbone_method(bb, sensor, f"encoder x{scale:g}"),
                                    params_for_seed=lambda seed, p=params: p)
       cfg = protocol_config("cpu", "finetune", task, bb.model.spec(sensor).is_optical, lr=lr)
-      metric = HEADLINE[task][0]
       result, _ = probe(method, data, cfg, list(range(seeds)), log=lambda *a: None)
       row["scaled"] = {"scale": scale, "lr": cfg.lr, "steps": cfg.steps,
                        "scaled_tokens": token_stats(bb.model, params, sensor, x),
